@@ -1,0 +1,239 @@
+"""The ``handover`` command line: run the system, look at it, measure it.
+
+Every command reads the same settings as the services (``HANDOVER_`` environment variables and
+``.env``); its options override them for this run. ``handover COMMAND --help`` explains each.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from shared.runtime import stop_on_signals
+from shared.settings import Settings
+from shared.topics import SERVICES
+
+app = typer.Typer(
+    help="Reactive human-to-robot handovers (Yang et al., IROS 2020): grasp classification, "
+    "planning and a reactive executive as processes over Zenoh.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+bus_app = typer.Typer(help="The message bus: measure it.", no_args_is_help=True)
+app.add_typer(bus_app, name="bus")
+console = Console()
+
+CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]
+PortOpt = Annotated[
+    Optional[int], typer.Option(help="Service i listens on tcp/127.0.0.1:<base-port + i> (default: HANDOVER_LAUNCHER__BASE_PORT or 7450).")
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+
+
+def _settings(cell: str | None = None, base_port: int | None = None, connect: list[str] | None = None) -> Settings:
+    over: dict = {}
+    if cell:
+        over["cell"] = cell
+    if base_port:
+        over["launcher"] = {"base_port": base_port}
+    if connect:
+        over["bus"] = {"connect": connect}
+    return Settings(**over)
+
+
+def _configure_logging() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s launcher %(levelname)s: %(message)s")
+
+
+@app.command()
+def up(
+    cell: CellOpt = None,
+    base_port: PortOpt = None,
+    only: Annotated[Optional[str], typer.Option(help=f"Comma-separated subset of: {', '.join(SERVICES)}.")] = None,
+) -> None:
+    """Start every service as its own process on loopback; restart crashed ones; Ctrl-C stops all.
+
+    Each service listens on its own loopback port and connects to the others (explicit
+    endpoints, no multicast). A service that crashes is restarted with a doubling back-off.
+    SIGINT or SIGTERM stops every service (SIGKILL after a timeout) and leaves no process behind.
+    """
+    from services.launcher import Launcher
+
+    _configure_logging()
+    settings = _settings(cell, base_port)
+    services = tuple(s.strip() for s in only.split(",")) if only else SERVICES
+    try:
+        launcher = Launcher(settings, services)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--only") from None
+    console.print(f"[bold]handover up[/]: cell {settings.cell}; endpoints:")
+    for name, ep in launcher.endpoints.items():
+        if name in services:
+            console.print(f"  {name:14s} {ep}")
+    console.print("`handover status` shows who is alive; Ctrl-C stops everything.")
+    launcher.run(stop_on_signals())
+
+
+def _status_rows(settings: Settings, wait_s: float) -> list[dict]:
+    from services.launcher import endpoints
+    from shared.bus import Bus
+    from shared.health import HealthMonitor
+
+    if not settings.bus.connect:
+        settings = settings.model_copy(
+            update={"bus": settings.bus.model_copy(update={"connect": list(endpoints(settings.launcher.base_port).values())})}
+        )
+    with Bus(settings, "status-cli") as bus:
+        monitor = HealthMonitor(bus)
+        time.sleep(wait_s)
+        rows = []
+        for h in monitor.snapshot():
+            s = h.status
+            rows.append(
+                {
+                    "service": h.service,
+                    "alive": h.alive,
+                    "heard_s_ago": None if h.heard_s_ago is None else round(h.heard_s_ago, 2),
+                    "pid": s.pid if s else None,
+                    "uptime_s": round(s.uptime_s, 1) if s else None,
+                    "state": s.state if s else None,
+                    "msgs_in": s.msgs_in if s else None,
+                    "msgs_out": s.msgs_out if s else None,
+                    "decode_errors": sum(s.decode_errors.values()) if s else None,
+                    "last_error": s.last_error if s else None,
+                }
+            )
+    return rows
+
+
+def _print_status(rows: list[dict]) -> None:
+    table = Table(title="handover services")
+    for col in ("service", "alive", "pid", "uptime s", "state", "in", "out", "bad msgs", "heard", "last error"):
+        table.add_column(col)
+    for r in rows:
+        dash = "-"
+        table.add_row(
+            r["service"],
+            "[green]yes[/]" if r["alive"] else "[red]no[/]",
+            str(r["pid"] or dash),
+            str(r["uptime_s"] if r["uptime_s"] is not None else dash),
+            r["state"] or dash,
+            str(r["msgs_in"] if r["msgs_in"] is not None else dash),
+            str(r["msgs_out"] if r["msgs_out"] is not None else dash),
+            str(r["decode_errors"] if r["decode_errors"] is not None else dash),
+            f"{r['heard_s_ago']} s ago" if r["heard_s_ago"] is not None else "never",
+            r["last_error"] or "",
+        )
+    console.print(table)
+
+
+@app.command()
+def status(
+    cell: CellOpt = None,
+    base_port: PortOpt = None,
+    connect: Annotated[
+        Optional[list[str]], typer.Option(help="Endpoint to join (repeatable); default: the endpoints `handover up` uses.")
+    ] = None,
+    wait: Annotated[float, typer.Option(help="Seconds to listen for heartbeats.")] = 1.5,
+    as_json: JsonOpt = False,
+) -> None:
+    """Who is alive (liveliness tokens) and each service's last heartbeat."""
+    rows = _status_rows(_settings(cell, base_port, connect), wait)
+    if as_json:
+        print(json.dumps({"services": rows}))
+    else:
+        _print_status(rows)
+    if not any(r["alive"] for r in rows):
+        raise typer.Exit(1)
+
+
+@app.command()
+def demo(
+    cell: CellOpt = None,
+    base_port: PortOpt = None,
+    duration: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (default: until Ctrl-C).")] = None,
+) -> None:
+    """Run the whole system and show its status.
+
+    The bundled recording and the services' cores arrive with their issues; until then the demo
+    starts every service (as `handover up`) and prints who is alive every few seconds.
+    """
+    from services.launcher import Launcher
+
+    _configure_logging()
+    settings = _settings(cell, base_port)
+    launcher = Launcher(settings)
+    stop = stop_on_signals()
+    runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
+    runner.start()
+    deadline = None if duration is None else time.monotonic() + duration
+    try:
+        while not stop.is_set():
+            stop.wait(3.0)
+            if stop.is_set():
+                break
+            _print_status(_status_rows(settings, 1.0))
+            if deadline is not None and time.monotonic() >= deadline:
+                stop.set()
+    finally:
+        stop.set()
+        runner.join(timeout=10)
+
+
+@bus_app.command("bench")
+def bus_bench(
+    latency_n: Annotated[int, typer.Option(help="Messages per latency run (paced).")] = 300,
+    throughput_n: Annotated[int, typer.Option(help="Messages per throughput run (back to back).")] = 600,
+    rate: Annotated[float, typer.Option(help="Publish rate of the latency runs, Hz.")] = 100.0,
+    as_json: JsonOpt = False,
+) -> None:
+    """Publish-to-receive latency and throughput across two processes over loopback Zenoh.
+
+    Payloads: a 640x576 uint16 depth frame and a ~1 KiB message. Targets: depth frame p99 <= 5 ms
+    and >= 200 depth frames/s.
+    """
+    from services import bus_bench as bb
+
+    result = bb.run(latency_n, throughput_n, rate, log=(lambda _m: None) if as_json else console.print)
+    result["targets"] = {
+        "depth_p99_ms<=5": result["depth"].get("p99_ms", float("inf")) <= 5.0,
+        "depth_fps>=200": result["depth"].get("throughput_msgs_per_s", 0.0) >= 200.0,
+    }
+    if as_json:
+        print(json.dumps(result))
+        return
+    table = Table(title="bus bench (two processes, loopback)")
+    for col in ("payload", "bytes", "p50 ms", "p99 ms", "max ms", "msgs/s", "MB/s", "lost"):
+        table.add_column(col)
+    for name in ("depth", "small"):
+        e = result[name]
+        lost = (e["latency_sent"] - e["latency_received"]) + (e["throughput_sent"] - e["throughput_received"])
+        table.add_row(
+            name,
+            str(e["payload_bytes"]),
+            f"{e.get('p50_ms', float('nan')):.3f}",
+            f"{e.get('p99_ms', float('nan')):.3f}",
+            f"{e.get('max_ms', float('nan')):.3f}",
+            f"{e.get('throughput_msgs_per_s', 0):.0f}",
+            f"{e.get('throughput_MB_per_s', 0):.1f}",
+            str(lost),
+        )
+    console.print(table)
+    console.print(f"targets: {result['targets']}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

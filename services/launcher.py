@@ -1,0 +1,149 @@
+"""``handover up``: every service as its own OS process on loopback, restarted when it crashes.
+
+Topology: service *i* listens on ``tcp/127.0.0.1:<base_port + i>`` and connects to every other
+service's port, a full peer mesh with explicit endpoints and no multicast (the same rules the
+tests follow). A restarted service comes back on its own port and reconnects to the others.
+
+Supervision: a child that exits while the launcher is not stopping is restarted after a
+back-off that doubles on each consecutive crash (``backoff_initial_s`` up to ``backoff_max_s``)
+and resets once the child has stayed up ``healthy_after_s``. Every start, exit and restart is
+logged. On stop, children get SIGTERM, then SIGKILL after ``stop_timeout_s``. Each child also
+asks the kernel for SIGTERM when the launcher dies (``PR_SET_PDEATHSIG``), so even a killed
+launcher leaves no orphans. Children run in their own session, so a terminal's Ctrl-C reaches
+only the launcher, which then stops them in order (no child is mistaken for a crash).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+from shared.settings import Settings
+from shared.topics import SERVICES
+
+log = logging.getLogger("handover.launcher")
+_PR_SET_PDEATHSIG = 1
+
+
+def endpoints(base_port: int, services: tuple[str, ...] = SERVICES, host: str = "127.0.0.1") -> dict[str, str]:
+    """Each service's listen endpoint: ``tcp/<host>:<base_port + index>``."""
+    return {name: f"tcp/{host}:{base_port + i}" for i, name in enumerate(services)}
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    """One supervised service process."""
+
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    proc: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    backoff: float = 0.0
+    restart_at: float | None = None
+    history: list[int] = field(default_factory=list)
+    """Exit codes of the crashes so far."""
+
+
+class Launcher:
+    """Starts, supervises and stops the service processes of one cell."""
+
+    def __init__(self, settings: Settings, services: tuple[str, ...] = SERVICES, python: str = sys.executable):
+        unknown = set(services) - set(SERVICES)
+        if unknown:
+            raise ValueError(f"unknown services {sorted(unknown)}; expected some of {', '.join(SERVICES)}")
+        self.settings = settings
+        self.cfg = settings.launcher
+        self.endpoints = endpoints(self.cfg.base_port, SERVICES)
+        self.children: dict[str, Child] = {}
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+        for name in services:
+            env = dict(os.environ)
+            env.update(
+                HANDOVER_CELL=settings.cell,
+                HANDOVER_BUS__MODE="peer",
+                HANDOVER_BUS__LISTEN=f'["{self.endpoints[name]}"]',
+                HANDOVER_BUS__CONNECT="[" + ",".join(f'"{e}"' for n, e in self.endpoints.items() if n != name) + "]",
+                HANDOVER_BUS__MULTICAST_SCOUTING="false",
+                PYTHONUNBUFFERED="1",
+            )
+            self.children[name] = Child(name, [python, "-m", f"services.{name}"], env, backoff=self.cfg.backoff_initial_s)
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        for child in self.children.values():
+            self._spawn(child)
+
+    def _spawn(self, child: Child) -> None:
+        child.proc = subprocess.Popen(child.argv, env=child.env, preexec_fn=_die_with_parent, start_new_session=True)
+        child.started_at = time.monotonic()
+        child.restart_at = None
+        log.info("started %s (pid %d) on %s", child.name, child.proc.pid, self.endpoints[child.name])
+
+    def poll(self) -> None:
+        """Notice exits and restart children whose back-off has passed. Call it often."""
+        now = time.monotonic()
+        with self._lock:
+            if self._stopping.is_set():
+                return
+            for child in self.children.values():
+                if child.proc is not None and child.proc.poll() is not None:
+                    code = child.proc.returncode
+                    ran = now - child.started_at
+                    if ran >= self.cfg.healthy_after_s:
+                        child.backoff = self.cfg.backoff_initial_s
+                    child.history.append(code)
+                    child.restart_at = now + child.backoff
+                    log.warning("%s exited with code %s after %.1f s; restarting in %.1f s", child.name, code, ran, child.backoff)
+                    child.backoff = min(child.backoff * 2, self.cfg.backoff_max_s)
+                    child.proc = None
+                if child.proc is None and child.restart_at is not None and now >= child.restart_at:
+                    child.restarts += 1
+                    log.info("restarting %s (restart %d)", child.name, child.restarts)
+                    self._spawn(child)
+
+    def run(self, stop: threading.Event, period: float = 0.1) -> None:
+        """Supervise until ``stop`` is set, then stop every child."""
+        self.start()
+        try:
+            while not stop.wait(period):
+                self.poll()
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        """SIGTERM every child, SIGKILL the ones still up after ``stop_timeout_s``."""
+        with self._lock:
+            self._stopping.set()
+            procs = [c.proc for c in self.children.values() if c.proc is not None and c.proc.poll() is None]
+            for p in procs:
+                p.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + self.cfg.stop_timeout_s
+            for p in procs:
+                try:
+                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.warning("pid %d ignored SIGTERM; killing it", p.pid)
+                    p.kill()
+                    p.wait()
+            log.info("all services stopped")
+
+    def pids(self) -> dict[str, int | None]:
+        return {n: (c.proc.pid if c.proc is not None and c.proc.poll() is None else None) for n, c in self.children.items()}

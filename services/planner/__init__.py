@@ -1,0 +1,1 @@
+"""Motion planning for the Panda: IK, collisions, the ten grasp candidates, RRT-Connect, time parameterization; a queryable PlanRequest -> PlanResult."""

@@ -1,0 +1,1 @@
+"""Stands in for the Franka driver: executes trajectories, moves the gripper, publishes RobotState."""

@@ -1,0 +1,5 @@
+"""`python -m services.robot_sim`: run the robot_sim service until SIGTERM or SIGINT."""
+
+from services.robot_sim.service import main
+
+raise SystemExit(main())

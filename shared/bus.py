@@ -1,0 +1,275 @@
+"""The bus: a Zenoh session with typed publish, subscribe, latest-value, query and queryable.
+
+Every payload goes through :mod:`shared.codec`; every topic is bound to its message type in
+:mod:`shared.topics`, so the helpers take a :class:`~shared.topics.Topic` and check that the
+message matches it. A received payload that does not decode or validate is counted per message
+kind, logged once per kind with the reason, and dropped: a service never dies of bad input.
+An exception raised by a subscriber's callback is counted and logged the same way.
+
+Zenoh runs callbacks on its own threads, so callbacks must be quick: :meth:`Bus.latest` keeps
+only the newest message (what a 10 Hz executive wants) and counts what it overwrote.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import zenoh
+
+from shared import topics
+from shared.codec import DecodeError, decode, encode
+from shared.messages import Message
+from shared.settings import BusSettings, Settings
+
+log = logging.getLogger("handover.bus")
+M = TypeVar("M", bound=Message)
+
+
+class BusError(RuntimeError):
+    """A bus operation failed: no reply, an error reply, or a closed session."""
+
+
+def zenoh_config(bus: BusSettings) -> zenoh.Config:
+    """The Zenoh configuration for these settings (explicit endpoints, no surprises)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(bus.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
+    conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
+    conf.insert_json5("connect/timeout_ms", json.dumps(int(bus.connect_timeout_s * 1000)))
+    conf.insert_json5("connect/exit_on_failure", "false")
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(bus.gossip_scouting))
+    return conf
+
+
+class Counters:
+    """What a service reports in its heartbeat: traffic, decode errors per kind, last error."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.msgs_in = 0
+        self.msgs_out = 0
+        self.decode_errors: Counter[str] = Counter()
+        self.last_error: str | None = None
+        self._logged: set[str] = set()
+
+    def received(self) -> None:
+        with self._lock:
+            self.msgs_in += 1
+
+    def sent(self) -> None:
+        with self._lock:
+            self.msgs_out += 1
+
+    def error(self, kind: str, reason: str, decode_error: bool = True) -> None:
+        """Count an error of ``kind``; log it the first time this kind fails."""
+        with self._lock:
+            if decode_error:
+                self.decode_errors[kind] += 1
+            self.last_error = f"{kind}: {reason}" if not reason.startswith(kind) else reason
+            first = kind not in self._logged
+            self._logged.add(kind)
+        if first:
+            log.warning("dropped a bad %s (further ones are counted, not logged): %s", kind, reason)
+
+
+class Latest:
+    """The newest message of one topic, with a count of those overwritten before being read."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._value: Any = None
+        self._version = 0
+        self._read_version = 0
+        self.dropped = 0
+
+    def _put(self, msg: Any) -> None:
+        with self._cond:
+            if self._version != self._read_version and self._value is not None:
+                self.dropped += 1
+            self._value = msg
+            self._version += 1
+            self._cond.notify_all()
+
+    def get(self) -> Any:
+        """The newest message (or None), without marking it read."""
+        with self._cond:
+            return self._value
+
+    def take(self, timeout: float | None = None) -> Any:
+        """The newest unread message, waiting up to ``timeout`` s for one; None if none came."""
+        with self._cond:
+            if self._version == self._read_version:
+                self._cond.wait_for(lambda: self._version != self._read_version, timeout)
+            if self._version == self._read_version:
+                return None
+            self._read_version = self._version
+            return self._value
+
+
+class Bus:
+    """One process's Zenoh session, bound to a cell and a service name."""
+
+    def __init__(self, settings: Settings, service: str, counters: Counters | None = None):
+        self.settings = settings
+        self.cell = settings.cell
+        self.service = service
+        self.counters = counters or Counters()
+        self._session = zenoh.open(zenoh_config(settings.bus))
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._keep: list[Any] = []  # subscribers, queryables, tokens: alive as long as the bus
+        self._lock = threading.Lock()
+        self._closed = False
+
+    # -- publish / subscribe ------------------------------------------------------------------
+
+    def publish(self, topic: topics.Topic, msg: Message, service: str | None = None) -> None:
+        """Encode and put ``msg`` on ``topic`` (its type must be the topic's)."""
+        if not isinstance(msg, topic.type):
+            raise TypeError(f"{topic.name} carries {topic.type.__name__}, not {type(msg).__name__}")
+        key = topic.key(self.cell, service)
+        pub = self._publishers.get(key)
+        if pub is None:
+            with self._lock:
+                pub = self._publishers.get(key)
+                if pub is None:
+                    pub = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                    self._publishers[key] = pub
+        pub.put(encode(msg))
+        self.counters.sent()
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        """Put bytes on a key as they are (tests use it to send malformed payloads)."""
+        self._session.put(key, payload)
+
+    def subscribe(self, topic: topics.Topic, callback: Callable[[Any], None], service: str | None = None) -> None:
+        """Call ``callback(msg)`` for each valid message on ``topic``; bad ones are counted."""
+        kind = topic.type.__name__
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), topic.type)
+            except DecodeError as exc:
+                self.counters.error(kind, str(exc))
+                return
+            self.counters.received()
+            try:
+                callback(msg)
+            except Exception as exc:  # a bug in a handler must not kill the session's thread
+                self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False)
+                log.exception("handler for %s failed", kind)
+
+        self._keep.append(self._session.declare_subscriber(topic.key(self.cell, service), on_sample))
+
+    def latest(self, topic: topics.Topic, service: str | None = None) -> Latest:
+        """A :class:`Latest` slot that always holds the newest message of ``topic``."""
+        slot = Latest()
+        self.subscribe(topic, slot._put, service)
+        return slot
+
+    # -- query / queryable --------------------------------------------------------------------
+
+    def query(self, topic: topics.Topic, request: Message, reply_type: type[M], timeout: float = 5.0) -> M:
+        """Send ``request`` to the queryable on ``topic`` and return its decoded reply."""
+        if not isinstance(request, topic.type):
+            raise TypeError(f"{topic.name} takes {topic.type.__name__}, not {type(request).__name__}")
+        replies = self._session.get(topic.key(self.cell), payload=encode(request), timeout=timeout)
+        self.counters.sent()
+        for reply in replies:
+            if reply.ok is not None:
+                self.counters.received()
+                return decode(reply.ok.payload.to_bytes(), reply_type)
+            raise BusError(f"{topic.name}: {reply.err.payload.to_string()}")
+        raise BusError(f"{topic.name}: no reply within {timeout:.1f} s (is the service up?)")
+
+    def queryable(self, topic: topics.Topic, handler: Callable[[Any], Message]) -> None:
+        """Serve ``topic``: decode each request, reply with ``handler(request)``.
+
+        A request that does not decode gets an error reply naming the field and the reason; so
+        does one whose handler raises ``ValueError``. The handler runs on a Zenoh thread.
+        """
+        kind = topic.type.__name__
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload
+            try:
+                request = decode(payload.to_bytes() if payload is not None else b"", topic.type)
+            except DecodeError as exc:
+                self.counters.error(kind, str(exc))
+                query.reply_err(f"bad request: {exc}")
+                return
+            self.counters.received()
+            try:
+                reply = handler(request)
+            except ValueError as exc:
+                self.counters.error(f"{kind} handler", str(exc), decode_error=False)
+                query.reply_err(f"bad request: {exc}")
+                return
+            except Exception as exc:
+                self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False)
+                log.exception("queryable %s failed", kind)
+                query.reply_err(f"internal error: {type(exc).__name__}: {exc}")
+                return
+            query.reply(query.key_expr, encode(reply))
+            self.counters.sent()
+
+        self._keep.append(self._session.declare_queryable(topic.key(self.cell), on_query))
+
+    # -- liveliness ---------------------------------------------------------------------------
+
+    def declare_alive(self) -> None:
+        """Declare this service's liveliness token; it vanishes when the session ends."""
+        self._keep.append(self._session.liveliness().declare_token(topics.alive_key(self.cell, self.service)))
+
+    def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
+        """Call ``callback(service, alive)`` as tokens appear and vanish (present ones first)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            callback(topics.service_of(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+
+        key = topics.alive_key(self.cell)
+        self._keep.append(self._session.liveliness().declare_subscriber(key, on_sample, history=True))
+
+    def alive(self, timeout: float = 1.0) -> set[str]:
+        """The services of this cell whose liveliness tokens are visible now."""
+        names = set()
+        for reply in self._session.liveliness().get(topics.alive_key(self.cell), timeout=timeout):
+            if reply.ok is not None:
+                names.add(topics.service_of(str(reply.ok.key_expr)))
+        return names
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for obj in reversed(self._keep):
+            try:
+                obj.undeclare()
+            except Exception:  # already gone with a dead session
+                pass
+        self._keep.clear()
+        self._publishers.clear()
+        self._session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.05) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout`` s pass; True if it held."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(period)

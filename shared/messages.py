@@ -1,0 +1,410 @@
+"""Every message that crosses the bus, as pydantic v2 models.
+
+Each message carries ``stamp_ns`` (nanoseconds; the time the data it describes was taken, on
+the sender's clock) and ``cell`` (one robot workcell; many cells can share a bus). Arrays are
+ndarray fields (:func:`shared.codec.ArrayOf`) that travel as raw buffers; everything else is
+plain typed fields. Non-finite floats are refused everywhere: a NaN pose is a bad request, not
+a pose. The same models drive the panel's OpenAPI document.
+
+Frames: ``depth_camera_link`` is the depth camera's optical frame (x right, y down, z forward);
+``panda_link0`` is the robot base (z up). Units are SI (metres, radians, seconds) except depth
+images, which are uint16 millimetres as the Azure Kinect gives them (0 = invalid).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from shared.codec import ArrayOf
+from shared.taxonomy import GraspClass
+
+CELL_PATTERN = r"^[A-Za-z0-9_\-]+$"
+JOINT_COUNT = 32
+"""Joints per body in the Azure Kinect Body Tracking SDK layout (see shared.body)."""
+ARM_DOF = 7
+"""The Franka Panda's arm joints."""
+
+Vec3 = tuple[float, float, float]
+Side = Literal["left", "right"]
+Method = Literal["ours", "simple", "handpose"]
+"""The paper's three methods: grasp classification, one fixed grasp, grasp from hand pose."""
+
+
+class Model(BaseModel):
+    """Base of every model here: strict about unknown fields and non-finite numbers."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, arbitrary_types_allowed=True, frozen=False)
+
+
+class Message(Model):
+    """Base of every bus message."""
+
+    stamp_ns: int = Field(ge=0, description="when the data was taken, ns on the sender's clock")
+    cell: str = Field(default="cell0", pattern=CELL_PATTERN, description="the robot workcell")
+
+
+class Pose(Model):
+    """A rigid transform: position in metres, orientation as a unit quaternion (x, y, z, w)."""
+
+    position: Vec3 = (0.0, 0.0, 0.0)
+    orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+
+    @field_validator("orientation")
+    @classmethod
+    def _unit_quaternion(cls, q):
+        n = math.sqrt(sum(c * c for c in q))
+        if not 0.99 < n < 1.01:
+            raise ValueError(f"quaternion norm {n:.4f} is not 1")
+        return q if abs(n - 1.0) < 1e-9 else tuple(c / n for c in q)  # idempotent on unit input
+
+
+# --------------------------------------------------------------------------------------------
+# Camera and body tracker (the feed)
+
+
+class DepthFrame(Message):
+    """One depth image, uint16 millimetres, 0 = invalid (sensor_msgs/Image 16UC1)."""
+
+    frame_id: str = "depth_camera_link"
+    seq: int = Field(default=0, ge=0, description="frame counter from the camera")
+    depth: ArrayOf("uint16", (None, None)) = Field(description="H x W depth in millimetres")
+
+    @property
+    def height(self) -> int:
+        return int(self.depth.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.depth.shape[1])
+
+
+class CameraInfo(Message):
+    """Pinhole intrinsics of the depth camera and where the camera sits in the robot base."""
+
+    frame_id: str = "depth_camera_link"
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    distortion_model: str = "plumb_bob"
+    distortion: list[float] = Field(default_factory=list)
+    depth_mode: str = Field(default="", description="e.g. NFOV_UNBINNED, WFOV_2X2BINNED")
+    parent_frame: str = "panda_link0"
+    base_from_camera: Pose = Field(default_factory=Pose, description="camera pose in parent_frame (tf_static)")
+
+
+class Body(Model):
+    """One tracked body: 32 joints in the Azure Kinect order, in the depth camera frame."""
+
+    body_id: int = Field(ge=0)
+    positions: ArrayOf("float32", (JOINT_COUNT, 3)) = Field(description="metres, depth camera frame")
+    orientations: ArrayOf("float32", (JOINT_COUNT, 4)) = Field(description="quaternions x, y, z, w")
+    confidence: ArrayOf("uint8", (JOINT_COUNT,)) = Field(description="0 none, 1 low, 2 medium, 3 high")
+
+    @field_validator("confidence")
+    @classmethod
+    def _levels(cls, c):
+        if c.size and int(c.max()) > 3:
+            raise ValueError(f"confidence level {int(c.max())} is not one of 0-3")
+        return c
+
+
+class BodyFrame(Message):
+    """The body tracker's output for one depth frame: zero or more bodies."""
+
+    frame_id: str = "depth_camera_link"
+    bodies: list[Body] = Field(default_factory=list)
+
+
+class TruthHand(Model):
+    side: Side
+    label: GraspClass
+    holding: bool
+    hand_position: Vec3 = Field(description="panda_link0, metres")
+    object_pose: tuple[float, float, float, float, float, float, float] | None = Field(
+        default=None, description="x, y, z, qx, qy, qz, qw in panda_link0, or null"
+    )
+
+
+class Truth(Message):
+    """Ground truth of a simulated or labelled recording (never from a live camera)."""
+
+    subject: str = ""
+    hands: list[TruthHand] = Field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------
+# Perception -> tasker
+
+EstimateStatus = Literal["ok", "no_hand", "too_few_points", "out_of_range", "low_confidence"]
+
+
+class GraspEstimate(Message):
+    """The classifier's verdict on one tracked hand. ``status`` other than ok says why there
+    is no class: the estimate then carries no label or probabilities, never a guess."""
+
+    source_stamp_ns: int = Field(ge=0, description="stamp of the depth frame it came from")
+    body_id: int = Field(default=0, ge=0)
+    side: Side
+    status: EstimateStatus
+    reason: str = ""
+    label: GraspClass | None = None
+    probabilities: list[float] | None = Field(default=None, description="one per class, taxonomy order")
+    entropy: float | None = Field(default=None, ge=0)
+    hand_has_obj: bool = False
+    hand_position: Vec3 | None = Field(default=None, description="filtered, panda_link0")
+    grasp_pose: Pose | None = Field(default=None, description="canonical grasp of the class, panda_link0")
+    n_points: int = Field(default=0, ge=0)
+    latency_ms: float | None = Field(default=None, ge=0)
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.status == "ok" and (self.label is None or self.probabilities is None):
+            raise ValueError("an ok estimate needs a label and probabilities")
+        if self.status != "ok" and self.label is not None:
+            raise ValueError(f"a {self.status} estimate carries no label")
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Planning
+
+
+class Sphere(Model):
+    kind: Literal["sphere"] = "sphere"
+    name: str = ""
+    center: Vec3
+    radius: float = Field(gt=0)
+
+
+class Capsule(Model):
+    kind: Literal["capsule"] = "capsule"
+    name: str = ""
+    a: Vec3
+    b: Vec3
+    radius: float = Field(gt=0)
+
+
+class Box(Model):
+    kind: Literal["box"] = "box"
+    name: str = ""
+    pose: Pose
+    size: Vec3 = Field(description="full extents along the box axes, metres")
+
+    @field_validator("size")
+    @classmethod
+    def _positive(cls, s):
+        if min(s) <= 0:
+            raise ValueError(f"box size {s} must be positive")
+        return s
+
+
+Obstacle = Sphere | Capsule | Box
+
+
+class Trajectory(Model):
+    """A time-parameterized joint trajectory of the arm (positions, velocities at times)."""
+
+    trajectory_id: str = ""
+    times: ArrayOf("float64", (None,)) = Field(description="seconds from start, increasing")
+    positions: ArrayOf("float64", (None, ARM_DOF))
+    velocities: ArrayOf("float64", (None, ARM_DOF))
+
+    @model_validator(mode="after")
+    def _lengths(self):
+        n = len(self.times)
+        if len(self.positions) != n or len(self.velocities) != n:
+            raise ValueError(f"times ({n}), positions ({len(self.positions)}) and velocities ({len(self.velocities)}) differ in length")
+        if n and not (np.isfinite(self.positions).all() and np.isfinite(self.velocities).all()):
+            raise ValueError("trajectory holds non-finite values")
+        if n > 1 and np.any(np.diff(self.times) <= 0):
+            raise ValueError("times must increase strictly")
+        return self
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1]) if len(self.times) else 0.0
+
+
+PlanKind = Literal["grasp", "drop", "joint"]
+CandidateOutcomeName = Literal["ok", "no_ik", "in_collision", "occludes_camera", "plan_failed", "not_tried"]
+
+
+class PlanRequest(Message):
+    """Ask the planner for a motion. ``grasp``: the ten candidates around the class's canonical
+    grasp at ``object_pose``; ``drop``: to the drop configuration; ``joint``: to ``q_goal``."""
+
+    request_id: str = Field(min_length=1)
+    kind: PlanKind
+    q_start: tuple[float, float, float, float, float, float, float]
+    method: Method = "ours"
+    label: GraspClass | None = None
+    object_pose: Pose | None = None
+    hand_pose: Pose | None = None
+    q_goal: tuple[float, float, float, float, float, float, float] | None = None
+    obstacles: list[Obstacle] = Field(default_factory=list)
+    time_budget_s: float = Field(default=1.0, gt=0, le=30)
+
+    @model_validator(mode="after")
+    def _needs(self):
+        if self.kind == "grasp" and self.object_pose is None:
+            raise ValueError("a grasp request needs object_pose")
+        if self.kind == "joint" and self.q_goal is None:
+            raise ValueError("a joint request needs q_goal")
+        return self
+
+
+class CandidateOutcome(Model):
+    index: int = Field(ge=0)
+    theta_y: float
+    theta_z: float
+    outcome: CandidateOutcomeName
+    detail: str = ""
+    grasp_pose: Pose | None = None
+    standoff_pose: Pose | None = None
+
+
+class PlanResult(Message):
+    request_id: str
+    ok: bool
+    error: str | None = Field(default=None, description="why there is no plan (bad request, no candidate...)")
+    trajectory: Trajectory | None = None
+    approach: Trajectory | None = Field(default=None, description="standoff -> grasp straight line")
+    chosen: int | None = None
+    candidates: list[CandidateOutcome] = Field(default_factory=list)
+    planning_time_s: float = Field(default=0.0, ge=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Robot
+
+RobotMode = Literal["idle", "executing", "stopping", "estopped"]
+
+
+class RobotState(Message):
+    q: tuple[float, float, float, float, float, float, float]
+    dq: tuple[float, float, float, float, float, float, float] = (0.0,) * 7
+    gripper_width: float = Field(ge=0, le=0.08, description="metres between the fingers")
+    gripper_moving: bool = False
+    gripper_holding: bool = Field(default=False, description="the fingers stopped on an object")
+    mode: RobotMode = "idle"
+    trajectory_id: str = ""
+    trajectory_progress: float = Field(default=0.0, ge=0, le=1)
+    last_command_id: str = ""
+
+
+RobotCommandKind = Literal["trajectory", "gripper", "stop"]
+
+
+class RobotCommand(Message):
+    """Drive the arm: run a trajectory, move the gripper, or stop (smoothly; ``estop``: latch)."""
+
+    command_id: str = Field(min_length=1)
+    kind: RobotCommandKind
+    trajectory: Trajectory | None = None
+    gripper_width: float | None = Field(default=None, ge=0, le=0.08)
+    gripper_speed: float = Field(default=0.1, gt=0, le=0.2, description="m/s")
+    estop: bool = False
+
+    @model_validator(mode="after")
+    def _payload(self):
+        if self.kind == "trajectory" and self.trajectory is None:
+            raise ValueError("a trajectory command needs a trajectory")
+        if self.kind == "gripper" and self.gripper_width is None:
+            raise ValueError("a gripper command needs gripper_width")
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Executive, operator, trials, health
+
+
+class TaskerState(Message):
+    tick: int = Field(ge=0)
+    operator: str
+    logical_state: dict[str, bool] = Field(default_factory=dict)
+    method: Method = "ours"
+    paused: bool = False
+    trial_id: str = ""
+    goal: CandidateOutcome | None = None
+
+
+ControlAction = Literal["start", "pause", "resume", "stop", "estop", "reset", "set_method"]
+
+
+class Control(Message):
+    """An operator's command to the system (from the panel or the CLI)."""
+
+    action: ControlAction
+    method: Method | None = None
+
+    @model_validator(mode="after")
+    def _method(self):
+        if self.action == "set_method" and self.method is None:
+            raise ValueError("set_method needs method")
+        return self
+
+
+TrialOutcome = Literal["success", "hand_contact", "object_drop", "timeout", "aborted"]
+
+
+class TrialRecord(Message):
+    """One finished trial with the paper's metrics (Table I) and HandoverSim's outcome."""
+
+    trial_id: str
+    method: Method
+    scenario: str = ""
+    outcome: TrialOutcome
+    planning_success_rate: float | None = Field(default=None, ge=0, le=1)
+    grasp_success_rate: float | None = Field(default=None, ge=0, le=1)
+    action_execution_s: float | None = Field(default=None, ge=0)
+    total_execution_s: float | None = Field(default=None, ge=0)
+    trial_duration_s: float | None = Field(default=None, ge=0)
+    plans_followed: int = Field(default=0, ge=0)
+    plans_reached: int = Field(default=0, ge=0)
+    grasp_attempts: int = Field(default=0, ge=0)
+    grasp_successes: int = Field(default=0, ge=0)
+    hand_contacts: int = Field(default=0, ge=0)
+    replans: int = Field(default=0, ge=0)
+    backoffs: int = Field(default=0, ge=0)
+
+
+class ServiceStatus(Message):
+    """A service's heartbeat, once a second."""
+
+    service: str
+    pid: int = Field(ge=0)
+    uptime_s: float = Field(ge=0)
+    state: str = "running"
+    msgs_in: int = Field(default=0, ge=0)
+    msgs_out: int = Field(default=0, ge=0)
+    decode_errors: dict[str, int] = Field(default_factory=dict, description="per message kind")
+    last_error: str | None = None
+    detail: dict[str, float | int | str | None] = Field(default_factory=dict, description="service-specific figures")
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (
+        DepthFrame,
+        CameraInfo,
+        BodyFrame,
+        Truth,
+        GraspEstimate,
+        PlanRequest,
+        PlanResult,
+        RobotState,
+        RobotCommand,
+        TaskerState,
+        Control,
+        TrialRecord,
+        ServiceStatus,
+    )
+}
+"""Every message type by name."""

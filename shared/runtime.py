@@ -1,0 +1,143 @@
+"""The thin shell every service shares: join the bus, say alive, beat, stop cleanly.
+
+A service's ``service.py`` builds its core and hands :func:`run_service` a ``setup`` function
+that wires the core to the bus (subscriptions, queryables) and may return a loop to run in the
+main thread. The runner owns what is the same everywhere:
+
+- the bus session and the liveliness token ``handover/<cell>/alive/<service>``;
+- a :class:`~shared.messages.ServiceStatus` heartbeat every ``heartbeat_s`` (uptime, traffic,
+  decode errors per kind, the last error, plus the service's own ``detail`` figures);
+- SIGTERM and SIGINT: the stop event is set, the loop returns, the session closes, the process
+  exits 0 well within 2 s.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from shared import topics
+from shared.bus import Bus
+from shared.messages import ServiceStatus
+from shared.settings import Settings, load_settings
+
+log = logging.getLogger("handover.runtime")
+
+
+@dataclass
+class ServiceContext:
+    """What ``setup`` gets: the bus, the settings, the stop event and a place for figures."""
+
+    name: str
+    settings: Settings
+    bus: Bus
+    stop: threading.Event
+    started: float = field(default_factory=time.monotonic)
+    state: str = "running"
+    detail: dict[str, float | int | str | None] = field(default_factory=dict)
+    """Service-specific figures published in every heartbeat (latency percentiles, position)."""
+    detail_fn: Callable[[], dict] | None = None
+    """Called at each heartbeat to refresh ``detail`` (keep it cheap)."""
+
+    def status(self) -> ServiceStatus:
+        c = self.bus.counters
+        detail = dict(self.detail)
+        if self.detail_fn is not None:
+            detail.update(self.detail_fn())
+        return ServiceStatus(
+            stamp_ns=time.time_ns(),
+            cell=self.settings.cell,
+            service=self.name,
+            pid=os.getpid(),
+            uptime_s=time.monotonic() - self.started,
+            state=self.state,
+            msgs_in=c.msgs_in,
+            msgs_out=c.msgs_out,
+            decode_errors=dict(c.decode_errors),
+            last_error=c.last_error,
+            detail=detail,
+        )
+
+
+Setup = Callable[[ServiceContext], Callable[[], None] | None]
+
+
+def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
+    """An event that is set soon after SIGINT or SIGTERM.
+
+    The Python-level handler does nothing: the interpreter writes the signal number to a
+    wakeup pipe, and a watcher thread sets the event. Calling ``Event.set`` inside a signal
+    handler can deadlock (the handler may interrupt the main thread inside that very event's
+    lock, e.g. when SIGINT and SIGTERM arrive together), so nothing here runs in the handler.
+    Call it from the main thread.
+    """
+    stop = stop or threading.Event()
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: None)
+
+    def watch() -> None:
+        data = os.read(r, 16)
+        log.info("%s received, stopping", signal.Signals(data[0]).name)
+        stop.set()
+
+    threading.Thread(target=watch, name="signal-watch", daemon=True).start()
+    return stop
+
+
+def configure_logging(level: str, name: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level),
+        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
+    )
+
+
+def run_service(name: str, settings: Settings, setup: Setup | None = None) -> int:
+    """Run service ``name`` until SIGTERM/SIGINT; returns the process exit code."""
+    if name not in topics.SERVICES:
+        raise ValueError(f"unknown service {name!r}; expected one of {', '.join(topics.SERVICES)}")
+    configure_logging(settings.log_level, name)
+    stop = stop_on_signals()
+
+    bus = Bus(settings, name)
+    ctx = ServiceContext(name=name, settings=settings, bus=bus, stop=stop)
+    try:
+        loop = setup(ctx) if setup else None
+        bus.declare_alive()
+        beat = threading.Thread(target=_heartbeat, args=(ctx,), name=f"{name}-heartbeat", daemon=True)
+        beat.start()
+        log.info("%s up (cell %s, listen %s, connect %s)", name, settings.cell, settings.bus.listen, settings.bus.connect)
+        if loop is not None:
+            loop()
+        stop.wait()
+        beat.join(timeout=1.0)
+    finally:
+        stop.set()
+        bus.close()
+    log.info("%s stopped", name)
+    return 0
+
+
+def _heartbeat(ctx: ServiceContext) -> None:
+    period = ctx.settings.heartbeat_s
+    while not ctx.stop.is_set():
+        try:
+            ctx.bus.publish(topics.STATUS, ctx.status(), service=ctx.name)
+        except Exception as exc:  # the heartbeat must outlive a bad detail value
+            ctx.bus.counters.error("ServiceStatus", f"{type(exc).__name__}: {exc}", decode_error=False)
+        ctx.stop.wait(period)
+
+
+def service_main(name: str, setup: Setup | None = None, argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m services.<name>``: settings from env, .env and flags, then run."""
+    import sys
+
+    settings = load_settings(sys.argv[1:] if argv is None else argv, prog=f"python -m services.{name}")
+    return run_service(name, settings, setup)

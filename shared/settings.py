@@ -1,0 +1,93 @@
+"""Configuration for every process: pydantic-settings with the prefix ``HANDOVER_``.
+
+Nested fields use ``__``: ``HANDOVER_BUS__CONNECT='["tcp/zenohd:7447"]'`` sets
+``settings.bus.connect``. The same fields come from the environment (compose), a ``.env`` file
+in the working directory, or command-line flags (``--bus.connect``, see ``--help`` of any
+service). Later issues add each service's own section here, so one model lists every knob.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.messages import CELL_PATTERN
+
+
+class BusSettings(BaseModel):
+    """The Zenoh session. Peer mode with explicit endpoints; multicast scouting off by default
+    (Docker networks carry no multicast and tests must not find each other)."""
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on, e.g. tcp/127.0.0.1:7450")
+    connect: list[str] = Field(default_factory=list, description="endpoints to connect to, e.g. tcp/zenohd:7447")
+    multicast_scouting: bool = False
+    gossip_scouting: bool = True
+    connect_timeout_s: float = Field(default=1.0, gt=0)
+
+
+class PanelSettings(BaseModel):
+    host: str = Field(default="127.0.0.1", description="bind address; 0.0.0.0 only inside a container")
+    port: int = Field(default=8080, ge=1, le=65535)
+    token: str | None = Field(default=None, description="bearer token for mutating endpoints; generated when unset")
+
+
+class ReplaySettings(BaseModel):
+    """camera_replay: which recording, how fast. The service watches ``file`` and plays each
+    new version of it (a refused or finished recording is retried when the file changes)."""
+
+    file: Path | None = Field(default=None, description="MCAP recording to replay")
+    speed: float = Field(default=1.0, gt=0, description="multiple of the recorded rate")
+    loop: bool = False
+    start_delay_s: float = Field(
+        default=0.0, ge=0, le=60, description="wait before the first frame of a recording, so subscribers can join"
+    )
+    poll_s: float = Field(default=0.5, gt=0, le=10, description="how often to look for a new version of file")
+
+
+class LauncherSettings(BaseModel):
+    """``handover up``: where the local processes listen and how crashed ones come back."""
+
+    base_port: int = Field(default=7450, ge=1024, le=65000, description="service i listens on base_port + i")
+    backoff_initial_s: float = Field(default=0.5, gt=0)
+    backoff_max_s: float = Field(default=10.0, gt=0)
+    healthy_after_s: float = Field(default=30.0, gt=0, description="uptime that resets the back-off")
+    stop_timeout_s: float = Field(default=3.0, gt=0)
+
+
+class Settings(BaseSettings):
+    """Every setting of every handover process."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="HANDOVER_", env_nested_delimiter="__", env_file=".env", extra="forbid", nested_model_default_partial_update=True
+    )
+
+    cell: str = Field(default="cell0", pattern=CELL_PATTERN, description="the workcell this process serves")
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    heartbeat_s: float = Field(default=1.0, gt=0, description="ServiceStatus period")
+    bus: BusSettings = Field(default_factory=BusSettings)
+    panel: PanelSettings = Field(default_factory=PanelSettings)
+    replay: ReplaySettings = Field(default_factory=ReplaySettings)
+    launcher: LauncherSettings = Field(default_factory=LauncherSettings)
+
+
+def load_settings(argv: list[str] | None = None, prog: str = "handover") -> Settings:
+    """Settings from the environment and ``.env``; with ``argv``, command-line flags on top."""
+    if argv is None:
+        return Settings()
+    return Settings(_cli_parse_args=argv, _cli_prog_name=prog, _cli_implicit_flags=True)
+
+
+def setting_paths(model: type[BaseModel] = Settings, prefix: str = "") -> set[str]:
+    """Every leaf setting as its environment variable name (``HANDOVER_BUS__CONNECT``...)."""
+    names: set[str] = set()
+    for name, field in model.model_fields.items():
+        ann = field.annotation
+        key = f"{prefix}{name.upper()}"
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            names |= setting_paths(ann, key + "__")
+        names.add(key)
+    return {f"HANDOVER_{n}" for n in names} if not prefix else names

@@ -1,0 +1,74 @@
+"""Each service as a real process: liveliness token, heartbeat, flags, clean stop in < 2 s."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from shared import topics
+from shared.bus import Bus, wait_for
+from shared.settings import setting_paths
+from shared.topics import SERVICES
+from tests.conftest import free_port, loopback_settings
+
+
+def start_service(name: str, port: int, cell: str) -> subprocess.Popen:
+    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{port}"]', HANDOVER_HEARTBEAT_S="0.2")
+    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=env, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("name", SERVICES)
+def test_service_is_alive_beats_and_stops_on_sigterm(name, cell):
+    port = free_port()
+    proc = start_service(name, port, cell)
+    bus = Bus(loopback_settings(connect=[port], cell=cell), "test")
+    try:
+        beats = []
+        bus.subscribe(topics.STATUS, beats.append, service=name)
+        assert wait_for(lambda: name in bus.alive(timeout=0.3), 15), f"{name} never declared its token"
+        assert wait_for(lambda: len(beats) >= 2, 5)
+        first = beats[-1]
+        assert first.service == name and first.pid == proc.pid and first.uptime_s > 0
+        assert beats[-1].uptime_s > beats[0].uptime_s and beats[-1].decode_errors == {}
+        assert proc.poll() is None
+    finally:
+        bus.close()
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    code = proc.wait(timeout=5)
+    assert code == 0
+    assert time.monotonic() - t0 < 2.0, "service took more than 2 s to stop"
+    assert "stopped" in proc.stderr.read()
+
+
+def test_sigint_stops_a_service_too(cell):
+    port = free_port()
+    proc = start_service("planner", port, cell)
+    bus = Bus(loopback_settings(connect=[port], cell=cell), "test")
+    try:
+        assert wait_for(lambda: "planner" in bus.alive(timeout=0.3), 15)
+    finally:
+        bus.close()
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGTERM)  # both at once: the case that deadlocks a naive handler
+    assert proc.wait(timeout=2) == 0
+
+
+def test_service_help_lists_settings():
+    out = subprocess.run([sys.executable, "-m", "services.tasker", "--help"], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0
+    assert "--bus.connect" in out.stdout and "--cell" in out.stdout
+
+
+def test_bad_flag_is_refused_with_its_name():
+    out = subprocess.run([sys.executable, "-m", "services.tasker", "--bus.mode", "router"], capture_output=True, text=True, timeout=30)
+    assert out.returncode != 0
+    assert "bus.mode" in out.stderr
+
+
+def test_setting_paths_cover_nested_fields():
+    paths = setting_paths()
+    assert {"HANDOVER_CELL", "HANDOVER_BUS__CONNECT", "HANDOVER_PANEL__PORT", "HANDOVER_LAUNCHER__BASE_PORT"} <= paths
