@@ -58,6 +58,29 @@ class LauncherSettings(BaseModel):
     stop_timeout_s: float = Field(default=3.0, gt=0)
 
 
+class PlannerSettings(BaseModel):
+    """planner: candidate geometry, collision margins, search and time budgets (see
+    services/planner for why each default is what it is)."""
+
+    standoff_m: float = Field(default=0.10, gt=0, le=0.4, description="standoff distance back along the approach axis")
+    padding_m: float = Field(default=0.01, ge=0, le=0.1, description="added to every obstacle but the block")
+    motion_resolution_m: float = Field(
+        default=0.01, gt=0, le=0.05, description="most any robot point may move between two collision checks"
+    )
+    sight_margin_m: float = Field(
+        default=0.06, ge=0, le=0.3, description="the camera-to-block sight line stops this short of the block centre"
+    )
+    sight_radius_m: float = Field(default=0.01, gt=0, le=0.1, description="radius of the camera-to-block sight line")
+    approach_step_m: float = Field(default=0.01, gt=0, le=0.05, description="Cartesian IK step of the approach")
+    approach_cone_deg: float = Field(default=10.0, gt=0, le=45, description="half angle of the approach cone")
+    ik_seeds: int = Field(default=6, ge=1, le=64, description="IK seeds per pose, the current configuration first")
+    max_budget_s: float = Field(default=2.0, gt=0, le=30, description="cap on a request's time_budget_s")
+    simplify_s: float = Field(default=0.05, ge=0, le=1, description="path simplification time per plan")
+    sample_dt_s: float = Field(default=0.01, gt=0, le=0.1, description="trajectory sample period")
+    queue_depth: int = Field(default=4, ge=1, le=64, description="requests waiting for the planning thread")
+    seed: int = Field(default=0, description="random seed of IK restarts and of the sampling planner")
+
+
 class Settings(BaseSettings):
     """Every setting of every handover process."""
 
@@ -72,6 +95,7 @@ class Settings(BaseSettings):
     panel: PanelSettings = Field(default_factory=PanelSettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)
     launcher: LauncherSettings = Field(default_factory=LauncherSettings)
+    planner: PlannerSettings = Field(default_factory=PlannerSettings)
 
 
 def load_settings(argv: list[str] | None = None, prog: str = "handover") -> Settings:
