@@ -15,6 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from services.cli_classifier import app as classifier_app
 from shared.runtime import stop_on_signals
 from shared.settings import Settings
 from shared.topics import SERVICES
@@ -28,6 +29,7 @@ app = typer.Typer(
 )
 bus_app = typer.Typer(help="The message bus: measure it.", no_args_is_help=True)
 app.add_typer(bus_app, name="bus")
+app.add_typer(classifier_app, name="classifier")
 console = Console()
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]

@@ -159,6 +159,7 @@ class GraspEstimate(Message):
     entropy: float | None = Field(default=None, ge=0)
     hand_has_obj: bool = False
     hand_position: Vec3 | None = Field(default=None, description="filtered, panda_link0")
+    hand_pose: Pose | None = Field(default=None, description="tracked wrist frame (x to the fingers, z out of the palm), panda_link0")
     grasp_pose: Pose | None = Field(default=None, description="canonical grasp of the class, panda_link0")
     n_points: int = Field(default=0, ge=0)
     latency_ms: float | None = Field(default=None, ge=0)
@@ -245,8 +246,10 @@ class PlanRequest(Message):
     q_start: tuple[float, float, float, float, float, float, float]
     method: Method = "ours"
     label: GraspClass | None = None
+    side: Side = Field(default="right", description="the hand that holds the block (the canonical frame is mirrored)")
     object_pose: Pose | None = None
-    hand_pose: Pose | None = None
+    hand_pose: Pose | None = Field(default=None, description="the holding hand's wrist frame, panda_link0")
+    camera_position: Vec3 | None = Field(default=None, description="the camera's optical centre, panda_link0 (for line of sight)")
     q_goal: tuple[float, float, float, float, float, float, float] | None = None
     obstacles: list[Obstacle] = Field(default_factory=list)
     time_budget_s: float = Field(default=1.0, gt=0, le=30)

@@ -58,12 +58,23 @@ class LauncherSettings(BaseModel):
     stop_timeout_s: float = Field(default=3.0, gt=0)
 
 
+class ClassifierSettings(BaseModel):
+    """classifier: which model, which hands count, how the hand position is smoothed."""
+
+    model: Path | None = Field(default=None, description="the .onnx (its card beside it); default: models/grasp_pointnet2.onnx")
+    min_confidence: int = Field(default=1, ge=0, le=3, description="lowest body-tracker confidence of the HAND joint to classify")
+    smoothing: float = Field(default=0.5, gt=0, le=1, description="weight of the newest hand position in the low-pass filter")
+    reset_distance_m: float = Field(default=0.10, gt=0, description="a jump larger than this restarts the filter")
+    max_body_skew_s: float = Field(default=0.05, gt=0, description="largest depth-to-body stamp difference that still pairs them")
+    seed: int = Field(default=0, description="seed of the crop's point resampling")
+
+
 class PlannerSettings(BaseModel):
     """planner: candidate geometry, collision margins, search and time budgets (see
     services/planner for why each default is what it is)."""
 
     standoff_m: float = Field(default=0.10, gt=0, le=0.4, description="standoff distance back along the approach axis")
-    padding_m: float = Field(default=0.01, ge=0, le=0.1, description="added to every obstacle but the block")
+    padding_m: float = Field(default=0.005, ge=0, le=0.1, description="added to every obstacle but the block")
     motion_resolution_m: float = Field(
         default=0.01, gt=0, le=0.05, description="most any robot point may move between two collision checks"
     )
@@ -95,6 +106,7 @@ class Settings(BaseSettings):
     panel: PanelSettings = Field(default_factory=PanelSettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)
     launcher: LauncherSettings = Field(default_factory=LauncherSettings)
+    classifier: ClassifierSettings = Field(default_factory=ClassifierSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
 
 

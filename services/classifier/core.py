@@ -1,0 +1,113 @@
+"""The classifier core: depth frame + body frame + camera info -> one GraspEstimate per hand.
+
+Pure: numpy, onnxruntime and typed messages; no Zenoh, no clock, no threads. For every tracked
+hand it runs the run-time crop (shared.handcrop, the same call the dataset made), rotates the
+crop into the base's axes, samples and groups it, and classifies both hands of a body in one
+batch. What it cannot classify it says, with the reason: no body (``no_hand``), a hand joint the
+tracker does not see well enough (``low_confidence``), a hand outside the camera's range
+(``out_of_range``) or too few valid depth pixels around it (``too_few_points``). Never a guess.
+
+For a holding class the estimate carries the class's canonical grasp pose (shared.taxonomy),
+placed on the tracked wrist frame. The hand position is low-pass filtered per (body, side), so
+the executive's "stable" predicate sees the hand, not the tracker's jitter.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.classifier.features import gravity_aligned, network_inputs
+from services.classifier.model import GraspModel, entropy, softmax
+from shared.body import HAND_JOINTS, wrist_frame
+from shared.geometry import matrix_pose, pose_matrix
+from shared.handcrop import crop_hand
+from shared.messages import BodyFrame, CameraInfo, DepthFrame, GraspEstimate
+from shared.settings import ClassifierSettings
+from shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES, canonical_grasp_pose
+
+SIDES = ("left", "right")
+
+
+@dataclass
+class _Filter:
+    """Exponential smoothing of one hand's base-frame position."""
+
+    alpha: float
+    reset: float
+    value: np.ndarray | None = None
+
+    def update(self, x: np.ndarray) -> np.ndarray:
+        if self.value is None or np.linalg.norm(x - self.value) > self.reset:
+            self.value = x.copy()
+        else:
+            self.value = self.value + self.alpha * (x - self.value)
+        return self.value
+
+
+@dataclass
+class Classifier:
+    """Classifies the hands in a depth frame (see the module docstring)."""
+
+    model: GraspModel
+    settings: ClassifierSettings = field(default_factory=ClassifierSettings)
+    _filters: dict[tuple[int, str], _Filter] = field(default_factory=dict)
+    _rng: np.random.Generator | None = None
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.settings.seed)
+        self.radius = float(self.model.card["crop_radius_m"])
+        self.n_points = int(self.model.card["n_points"])
+
+    def classify(self, depth: DepthFrame, body: BodyFrame | None, info: CameraInfo) -> list[GraspEstimate]:
+        t0 = time.perf_counter()
+        if (depth.width, depth.height) != (info.width, info.height):
+            raise ValueError(f"depth frame is {depth.width}x{depth.height} but camera info says {info.width}x{info.height}")
+        T_base_cam = pose_matrix(info.base_from_camera)
+        R = T_base_cam[:3, :3]
+        base = dict(stamp_ns=depth.stamp_ns, cell=depth.cell, source_stamp_ns=depth.stamp_ns)
+        if body is None or not body.bodies:
+            return [GraspEstimate(**base, side=s, status="no_hand", reason="the body tracker sees no body") for s in SIDES]
+
+        out: list[GraspEstimate | None] = []
+        pending: list[tuple[int, dict, np.ndarray]] = []  # (slot in out, fields, network cloud)
+        for b in body.bodies:
+            for side in SIDES:
+                hand_j = HAND_JOINTS[side][1]
+                fields = dict(base, body_id=b.body_id, side=side)
+                conf = int(b.confidence[hand_j])
+                if conf < self.settings.min_confidence:
+                    out.append(GraspEstimate(**fields, status="low_confidence", reason=f"tracker confidence {conf} < {self.settings.min_confidence}"))
+                    continue
+                hand_cam = b.positions[hand_j].astype(np.float64)
+                crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, self.radius, self.n_points, self._rng)
+                if not crop.ok:
+                    out.append(GraspEstimate(**fields, status=crop.status, reason=crop.reason, n_points=crop.n_valid))
+                    continue
+                key = (b.body_id, side)
+                filt = self._filters.setdefault(key, _Filter(self.settings.smoothing, self.settings.reset_distance_m))
+                hand_base = filt.update(R @ hand_cam + T_base_cam[:3, 3])
+                T_base_wrist = T_base_cam @ wrist_frame(b.positions, b.orientations, side)
+                fields.update(n_points=crop.n_valid, hand_position=tuple(float(v) for v in hand_base), hand_pose=matrix_pose(T_base_wrist))
+                out.append(None)
+                pending.append((len(out) - 1, fields, gravity_aligned(crop.sample, R)))
+
+        if pending:
+            logits = self.model.logits(network_inputs(np.stack([p[2] for p in pending])))
+            probs = softmax(logits.astype(np.float64))
+            ent = entropy(probs)
+            ms = (time.perf_counter() - t0) * 1e3
+            for (slot, fields, _), p, h in zip(pending, probs, ent):
+                label = GRASP_CLASSES[int(p.argmax())]
+                holding = label in HOLDING_CLASSES
+                grasp = None
+                if holding:
+                    T_wrist = pose_matrix(fields["hand_pose"])
+                    grasp = matrix_pose(canonical_grasp_pose(label, T_wrist, fields["side"]))
+                out[slot] = GraspEstimate(
+                    **fields, status="ok", label=label, probabilities=[float(v) for v in p], entropy=float(h),
+                    hand_has_obj=holding, grasp_pose=grasp, latency_ms=ms,
+                )
+        return [e for e in out if e is not None]

@@ -1,0 +1,1 @@
+"""Training the grasp classifier (torch; the `train` extra). The service never imports this."""

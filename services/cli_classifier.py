@@ -1,0 +1,92 @@
+"""``handover classifier ...``: train, export, evaluate and benchmark the grasp classifier."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from shared.taxonomy import GRASP_CLASSES
+
+app = typer.Typer(help="The grasp classifier: train it, export it to ONNX, evaluate it, benchmark it.", no_args_is_help=True)
+console = Console(stderr=True)
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+
+
+def _need(path: Path, what: str) -> None:
+    if not path.exists():
+        raise typer.BadParameter(f"{path}: no such {what}")
+
+
+@app.command()
+def train(
+    data: Annotated[Path, typer.Option(help="Dataset directory from `handover world dataset`.")],
+    out: Annotated[Path, typer.Option(help="Where checkpoints, history.json and curves.png go.")] = Path("out/classifier"),
+    epochs: Annotated[int, typer.Option(min=1)] = 12,
+    batch_size: Annotated[int, typer.Option(min=2)] = 32,
+    lr: Annotated[float, typer.Option(help="Peak learning rate (one-cycle schedule).")] = 2e-3,
+    seed: int = 0,
+    val_subject: Annotated[Optional[list[int]], typer.Option(help="Subject id(s) held out for validation (default: the last).")] = None,
+    threads: Annotated[int, typer.Option(min=1, help="torch threads and sampler processes.")] = 2,
+    limit: Annotated[Optional[int], typer.Option(help="Use a random subset of this many crops (quick runs).")] = None,
+) -> None:
+    """Train PointNet++ on hand crops; validate on subjects never seen in training (needs the `train` extra)."""
+    from services.classifier.training.train import train as run
+
+    _need(data, "dataset directory")
+    summary = run(data, out, epochs, batch_size, lr, seed, val_subject, threads, limit, log=console.print)
+    console.print(f"best validation accuracy {summary['best_val_acc']:.4f}; checkpoints and curves in {out}")
+    print(json.dumps(summary))
+
+
+@app.command()
+def export(
+    checkpoint: Annotated[Path, typer.Option(help="A .pt checkpoint from `train`.")] = Path("out/classifier/best.pt"),
+    out: Annotated[Path, typer.Option(help="The .onnx to write; the card goes beside it (.json).")] = Path("models/grasp_pointnet2.onnx"),
+) -> None:
+    """Export a checkpoint to ONNX and write its model card (classes, inputs, training, sha256)."""
+    from services.classifier.training.export import export as run
+
+    _need(checkpoint, "checkpoint")
+    card = run(checkpoint, out)
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and its card; sha256 {card['sha256'][:16]}...")
+
+
+@app.command("eval")
+def evaluate(
+    data: Annotated[Optional[Path], typer.Option(help="Dataset directory (crops of unseen subjects).")] = None,
+    feed: Annotated[Optional[Path], typer.Option(help="An MCAP feed with /handover/truth: runs the service's own crop.")] = None,
+    model: Annotated[Optional[Path], typer.Option(help="The .onnx (default: the shipped model).")] = None,
+    plot: Annotated[Optional[Path], typer.Option(help="Confusion matrix + detection rate PNG.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Accuracy, per-class accuracy, confusion matrix (Fig. 6a) and object detection rate (Fig. 6b)."""
+    from services.classifier import evaluate as ev
+    from services.classifier.model import DEFAULT_MODEL, GraspModel
+
+    if (data is None) == (feed is None):
+        raise typer.BadParameter("give exactly one of --data or --feed")
+    net = GraspModel.load(model or DEFAULT_MODEL)
+    if data is not None:
+        _need(data, "dataset directory")
+        result = ev.evaluate_dataset(net, data)
+    else:
+        _need(feed, "feed")
+        result = ev.evaluate_feed(net, feed)
+    if plot:
+        ev.plot_confusion(result, plot)
+    if as_json:
+        print(json.dumps(result))
+        return
+    table = Table(title=f"{net.path.name} on {data or feed} (n={result['n']})")
+    for col in ("class", "n", "accuracy", "detection rate"):
+        table.add_column(col)
+    for c in GRASP_CLASSES:
+        acc, det = result["per_class"][c], result["detection_rate"][c]
+        table.add_row(c, str(result["counts"][c]), "-" if acc is None else f"{acc:.3f}", "-" if det is None else f"{det:.3f}")
+    table.add_row("all", str(result["n"]), f"{result['accuracy']:.3f}", "")
+    Console().print(table)

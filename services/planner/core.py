@@ -1,0 +1,189 @@
+"""The planner's pure core: ``Planner.plan(PlanRequest) -> PlanResult``.
+
+No bus, no threads, no clock but its own time budget (``time.perf_counter``). One Planner
+owns pinocchio scratch data (IK, collision scenes), so it serves one thread at a time; the
+service gives it a worker thread of its own.
+
+A request, by kind:
+
+- ``grasp``: the base grasp of the request's method (see candidates), its ten candidates,
+  each evaluated (IK, collision, camera occlusion) until the budget runs out; the feasible
+  ones sorted by joint distance of their standoff from ``q_start``; then for each in that order
+  the straight approach (standoff -> grasp, inside the cone) and RRT-Connect to the standoff,
+  the first that succeeds is chosen. ``trajectory`` goes to the standoff, ``approach`` from
+  there to the grasp. The others keep their outcome (``ok``: feasible, not needed).
+- ``drop``: a joint-space plan to ``Q_DROP``.
+- ``joint``: a joint-space plan to ``q_goal``.
+
+Semantic problems with a request (a start outside the joint limits, a grasp request of method
+ours without a label or hand pose, an empty-hand class, a block obstacle far from
+object_pose, a malformed obstacle) raise ValueError naming the problem: the service turns it
+into an error reply. Failures of planning itself (nothing feasible, no path, start in
+collision) are an ``ok=False`` result with ``error`` saying why.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+
+import numpy as np
+
+from services.planner import timing
+from services.planner.approach import straight_approach
+from services.planner.candidates import (Candidate, feasible_goals, handpose_grasp, ours_grasp, simple_grasp)
+from services.planner.geometry import pose_to_matrix
+from services.planner.ik import IKSolver
+from services.planner.rrt import plan as plan_joint
+from services.planner.scene import BLOCK, build_scene, camera_position, obstacle_center
+from shared.messages import Box, PlanRequest, PlanResult
+from shared.panda import GRIPPER_WIDTH_MAX, Q_MAX, Q_MIN
+from shared.settings import PlannerSettings
+from shared.taxonomy import HOLDING_CLASSES
+
+Q_DROP = np.array([-0.951, 0.003, 0.0, -2.28, 0.0, 2.283, 0.785])
+"""The drop configuration: TCP at (0.30, -0.42, 0.25) m in panda_link0, gripper pointing down.
+Beside the robot on its right (-y), 25 cm over the table: away from where the person stands
+(+x) and from the side the person's right hand offers from (+y), low enough that the block
+does not bounce off the table. Found by IK from Q_HOME with joint 1 turned to the spot."""
+Q_DROP.setflags(write=False)
+LIMIT_TOL = 1e-3
+"""A start this close (rad) outside a joint limit is clipped in (encoder noise), farther is refused."""
+MAX_OBSTACLES = 256
+"""More obstacles than this is not a scene the body tracker makes: refused."""
+BLOCK_TOL = 0.05
+"""object_pose must lie within this distance (m) of the obstacle named block, when there is one."""
+MIN_SEARCH_S = 0.02
+"""Smallest slice of time worth giving RRT-Connect."""
+
+
+class Planner:
+    """Plans for one Panda; one thread at a time (it owns scratch data)."""
+
+    def __init__(self, settings: PlannerSettings | None = None):
+        self.settings = settings or PlannerSettings()
+        self.ik = IKSolver(self.settings.ik_seeds, self.settings.seed)
+        self._count = 0
+
+    # -- entry point ---------------------------------------------------------------------------
+
+    def plan(self, request: PlanRequest) -> PlanResult:
+        """Answer one request within its time budget (capped by settings.max_budget_s)."""
+        t0 = time.perf_counter()
+        budget = min(request.time_budget_s, self.settings.max_budget_s)
+        deadline = t0 + budget
+        self._count += 1
+        q_start = self._joint_vector(request.q_start, "q_start")
+        if len(request.obstacles) > MAX_OBSTACLES:
+            raise ValueError(f"{len(request.obstacles)} obstacles: more than {MAX_OBSTACLES} is not a scene")
+        if request.kind == "grasp":
+            result = self._grasp(request, q_start, deadline)
+        else:
+            goal = Q_DROP if request.kind == "drop" else self._joint_vector(request.q_goal, "q_goal")
+            result = self._to_joint(request, q_start, goal, deadline)
+        result.planning_time_s = time.perf_counter() - t0
+        return result
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    @staticmethod
+    def _joint_vector(q, what: str) -> np.ndarray:
+        arr = np.asarray(q, dtype=float)
+        bad = np.flatnonzero((arr < Q_MIN - LIMIT_TOL) | (arr > Q_MAX + LIMIT_TOL))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(f"{what}: joint {i + 1} = {arr[i]:.4f} rad is outside its limits "
+                             f"[{Q_MIN[i]:.4f}, {Q_MAX[i]:.4f}]")
+        return np.clip(arr, Q_MIN, Q_MAX)
+
+    def _scene(self, request: PlanRequest, target: np.ndarray | None):
+        s = self.settings
+        return build_scene(list(request.obstacles), s.padding_m, camera_position(request), target,
+                           s.sight_margin_m, s.sight_radius_m)
+
+    def _timed(self, path: np.ndarray, tag: str):
+        return timing.parameterize(path, dt=self.settings.sample_dt_s, trajectory_id=f"{tag}-{uuid.uuid4().hex[:8]}")
+
+    def _search(self, scene, qa, qb, deadline: float):
+        left = deadline - time.perf_counter()
+        return plan_joint(scene, qa, qb, max(0.0, left), self.settings.motion_resolution_m,
+                          min(self.settings.simplify_s, max(0.0, left)), GRIPPER_WIDTH_MAX,
+                          seed=self.settings.seed + self._count)
+
+    # -- joint goals ---------------------------------------------------------------------------
+
+    def _to_joint(self, request: PlanRequest, q_start: np.ndarray, goal: np.ndarray, deadline: float) -> PlanResult:
+        scene = self._scene(request, None).full
+        res = self._search(scene, q_start, goal, deadline)
+        if not res.ok:
+            return PlanResult(stamp_ns=request.stamp_ns, cell=request.cell, request_id=request.request_id, ok=False,
+                              error=f"no {request.kind} plan: {res.reason}")
+        return PlanResult(stamp_ns=request.stamp_ns, cell=request.cell, request_id=request.request_id, ok=True,
+                          trajectory=self._timed(res.path, request.kind))
+
+    # -- grasps --------------------------------------------------------------------------------
+
+    def base_grasp(self, request: PlanRequest) -> np.ndarray:
+        """The 4x4 grasp frame the ten candidates rotate, by method (see candidates)."""
+        T_obj = pose_to_matrix(request.object_pose)
+        blocks = [ob for ob in request.obstacles if ob.name == BLOCK]
+        for ob in blocks:
+            gap = float(np.linalg.norm(obstacle_center(ob) - T_obj[:3, 3]))
+            if gap > BLOCK_TOL:
+                raise ValueError(f"object_pose is {gap:.3f} m from the obstacle named {BLOCK!r}: "
+                                 f"they must describe the same block")
+        if request.method == "simple":
+            return simple_grasp(T_obj[:3, 3])
+        if request.hand_pose is None:
+            raise ValueError(f"method {request.method!r} needs hand_pose (the wrist frame in panda_link0)")
+        T_wrist = pose_to_matrix(request.hand_pose)
+        if request.method == "handpose":
+            return handpose_grasp(T_wrist, T_obj[:3, 3])
+        if request.label is None:
+            raise ValueError("method 'ours' needs label (the grasp class)")
+        if request.label not in HOLDING_CLASSES:
+            raise ValueError(f"label {request.label!r} is an empty-hand class: there is no block to take")
+        size = next((ob.size for ob in blocks if isinstance(ob, Box)), None)
+        side = getattr(request, "side", None) or "right"
+        return ours_grasp(request.label, T_wrist, T_obj, size, side)
+
+    def _grasp(self, request: PlanRequest, q_start: np.ndarray, deadline: float) -> PlanResult:
+        s = self.settings
+        base = self.base_grasp(request)
+        scene = self._scene(request, np.array(request.object_pose.position, dtype=float))
+        reply = dict(stamp_ns=request.stamp_ns, cell=request.cell, request_id=request.request_id)
+        if scene.full.collides(q_start, GRIPPER_WIDTH_MAX):
+            return PlanResult(**reply, ok=False, error="start configuration in collision with the scene or itself")
+        cands = feasible_goals(base, q_start, self.ik, scene, s.standoff_m,
+                               deadline=lambda: time.perf_counter() >= deadline)
+        order = sorted((c for c in cands if c.feasible), key=lambda c: c.distance)
+        chosen: Candidate | None = None
+        to_standoff = approach = None
+        for cand in order:
+            if chosen is not None:
+                cand.detail = f"feasible; candidate {chosen.index} was chosen"
+                continue
+            if deadline - time.perf_counter() < MIN_SEARCH_S:
+                cand.outcome, cand.detail = "not_tried", "feasible, but the time budget was spent before planning it"
+                continue
+            ap = straight_approach(self.ik, scene.grasp, cand.q_standoff, cand.standoff, cand.grasp, s.approach_step_m,
+                                   s.approach_cone_deg, s.motion_resolution_m)
+            if not ap.ok:
+                cand.outcome, cand.detail = "plan_failed", f"approach: {ap.reason}"
+                continue
+            res = self._search(scene.full, q_start, cand.q_standoff, deadline)
+            if not res.ok:
+                cand.outcome, cand.detail = "plan_failed", res.reason
+                continue
+            chosen, to_standoff, approach = cand, res.path, ap.path
+            cand.detail = "chosen" + (" (straight line)" if res.direct else f" (RRT-Connect, {len(res.path)} waypoints)")
+        outcomes = [c.message() for c in cands]
+        if chosen is None:
+            counts = {}
+            for c in cands:
+                counts[c.outcome] = counts.get(c.outcome, 0) + 1
+            summary = ", ".join(f"{n} {k}" for k, n in sorted(counts.items()))
+            return PlanResult(**reply, ok=False, error=f"no candidate could be planned ({summary})", candidates=outcomes)
+        return PlanResult(**reply, ok=True, trajectory=self._timed(to_standoff, "standoff"),
+                          approach=self._timed(approach, "approach"), chosen=chosen.index, candidates=outcomes)

@@ -1,0 +1,176 @@
+"""Inverse kinematics of the Panda's TCP: damped least squares on SE(3), several seeds.
+
+Why this shape. The loop is pinocchio's own IK example: the error is the SE(3) logarithm of
+the TCP's pose relative to the target, expressed in the TCP frame, and the step is the damped
+least-squares solution of ``J dq = -err`` with ``J = Jlog6 * J_local``. Damping keeps the step
+bounded near singularities; each step is also clipped to ``MAX_STEP`` rad so the iteration
+never leaps across the joint space, and the joints are clamped to ``[Q_MIN, Q_MAX]`` after
+every step, so a returned solution is always inside the limits.
+
+Seeds: the caller's seeds in order (the current configuration first, so the answer stays close
+to where the arm is), then random in-limit configurations from a seeded generator
+(deterministic). A solution may be rejected by the caller's ``accept(q)`` (collision,
+occlusion); the solver then keeps trying the remaining seeds and, if every converged
+solution was rejected, reports the rejection. A failure always carries a reason: out of reach
+(the target is farther from the shoulder than the arm can stretch), did not converge (with the
+best residual), or the rejection text.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg.lapack import dposv as _posv  # 6x6 SPD solve: 4x less overhead than np.linalg.solve
+
+from shared.panda import Q_MAX, Q_MIN, load_panda
+
+MAX_ITERS = 60
+"""Newton steps per seed; a converging seed needs 5-15 from a nearby start."""
+STALL_ITERS = 12
+"""Steps without halving the error after which a seed is abandoned."""
+POS_TOL = 1e-4
+"""Position tolerance (m)."""
+ROT_TOL = 1e-3
+"""Orientation tolerance (rad)."""
+DAMPING = 1e-6
+"""Damping of the least-squares step (squared, m^2 / rad^2 units)."""
+MAX_STEP = 0.5
+"""Largest joint step per iteration (rad, 2-norm)."""
+LIMIT_MARGIN = 1e-4
+"""Solutions keep this far (rad) inside the joint limits."""
+SHOULDER = np.array([0.0, 0.0, 0.333])
+"""Joint 2's axis in panda_link0: the centre of the arm's reachable sphere."""
+
+_LO = Q_MIN + LIMIT_MARGIN
+_HI = Q_MAX - LIMIT_MARGIN
+
+
+def _reach() -> float:
+    """A bound on the TCP's distance from the shoulder: the sum of the link offsets past joint 2
+    plus the TCP offset (nothing beyond it is reachable)."""
+    model = load_panda().model
+    total = sum(float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(3, model.njoints))
+    frame = model.frames[load_panda().tcp_frame]
+    return total + float(np.linalg.norm(frame.placement.translation))
+
+
+REACH = _reach()
+"""Upper bound (m) on the TCP's distance from the shoulder (about 1.0 m for the Panda)."""
+
+
+@dataclass
+class IKResult:
+    """The outcome of one IK query."""
+
+    ok: bool
+    """True when ``q`` reaches the target within tolerance and was accepted."""
+    q: np.ndarray | None = None
+    """The solution (7,), inside the joint limits; None on failure."""
+    reason: str = ""
+    """Why there is no solution (empty when ok)."""
+    rejected: list[str] = field(default_factory=list)
+    """Reasons the caller's ``accept`` gave for converged solutions it refused."""
+    position_error: float = math.inf
+    """Best position residual seen (m)."""
+    rotation_error: float = math.inf
+    """Best orientation residual seen (rad)."""
+    iterations: int = 0
+    """Newton steps spent over all seeds."""
+
+
+class IKSolver:
+    """Damped least-squares IK for the TCP. Owns its pinocchio data: one per thread."""
+
+    def __init__(self, n_seeds: int = 6, seed: int = 0):
+        panda = load_panda()
+        self._model = panda.model
+        self._data = panda.model.createData()
+        self._frame = panda.tcp_frame
+        self.n_seeds = n_seeds
+        self._rng = np.random.default_rng(seed)
+
+    def _converge(self, target: pin.SE3, q0: np.ndarray, max_iters: int) -> tuple[np.ndarray, float, float, int]:
+        """Newton-iterate from q0; returns (q, position error, rotation error, iterations).
+
+        Gives up early when the error has not halved in ``STALL_ITERS`` steps (a seed stuck on
+        a joint limit or in a local minimum): a fresh seed is cheaper than waiting."""
+        model, data, frame = self._model, self._data, self._frame
+        q = np.minimum(np.maximum(q0, _LO), _HI)
+        ep = er = math.inf
+        best, best_it = math.inf, 0
+        for it in range(1, max_iters + 1):
+            pin.framesForwardKinematics(model, data, q)
+            iMd = data.oMf[frame].actInv(target)
+            err = pin.log6(iMd).vector
+            ep, er = math.sqrt(err[:3] @ err[:3]), math.sqrt(err[3:] @ err[3:])
+            if ep < POS_TOL and er < ROT_TOL:
+                return q, ep, er, it
+            total = ep + er
+            if total < 0.5 * best:
+                best, best_it = total, it
+            elif it - best_it > STALL_ITERS:
+                return q, ep, er, it
+            J = -pin.Jlog6(iMd.inverse()) @ pin.computeFrameJacobian(model, data, q, frame, pin.LOCAL)
+            A = J @ J.T
+            A.flat[::7] += DAMPING
+            _, x, info = _posv(A, err)
+            if info != 0:  # not positive definite: cannot happen with damping > 0
+                return q, ep, er, it
+            dq = -J.T @ x
+            norm = math.sqrt(dq @ dq)
+            if norm > MAX_STEP:
+                dq *= MAX_STEP / norm
+            q = np.minimum(np.maximum(q + dq, _LO), _HI)
+        return q, ep, er, max_iters
+
+    def solve(
+        self,
+        target: np.ndarray,
+        seeds: Sequence[np.ndarray] = (),
+        accept: Callable[[np.ndarray], str | None] | None = None,
+        n_random: int | None = None,
+        max_iters: int = MAX_ITERS,
+    ) -> IKResult:
+        """A joint configuration putting the TCP at ``target`` (4x4 in panda_link0).
+
+        ``seeds`` are tried first, in order, then ``n_random`` random ones (default: enough to
+        make ``n_seeds`` in all, at least one). ``accept(q)`` returns None to take a converged
+        solution or a reason to refuse it. Never raises for an unreachable target: the result
+        says why."""
+        T = np.asarray(target, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"IK target must be a finite 4x4 transform, got shape {T.shape}")
+        dist = float(np.linalg.norm(T[:3, 3] - SHOULDER))
+        if dist > REACH:
+            return IKResult(False, reason=f"out of reach: target {dist:.3f} m from the shoulder, the arm reaches {REACH:.3f} m")
+        se3 = pin.SE3(T[:3, :3], T[:3, 3])
+        starts = [np.asarray(s, dtype=float) for s in seeds]
+        if n_random is None:
+            n_random = max(1, self.n_seeds - len(starts))
+        starts += list(self._rng.uniform(Q_MIN, Q_MAX, size=(n_random, 7)))
+        result = IKResult(False)
+        for q0 in starts:
+            q, ep, er, it = self._converge(se3, q0, max_iters)
+            result.iterations += it
+            if ep + er < result.position_error + result.rotation_error:
+                result.position_error, result.rotation_error = ep, er
+            if ep >= POS_TOL or er >= ROT_TOL:
+                continue
+            why = accept(q) if accept is not None else None
+            if why is None:
+                result.ok, result.q = True, q
+                result.position_error, result.rotation_error = ep, er
+                return result
+            result.rejected.append(why)
+        if result.rejected:
+            result.reason = f"{len(result.rejected)} solution(s) found, all refused: {result.rejected[0]}"
+        else:
+            result.reason = (
+                f"did not converge from {len(starts)} seeds (joint limits or orientation): best residual "
+                f"{result.position_error * 1000:.1f} mm, {math.degrees(result.rotation_error):.1f} deg"
+            )
+        return result

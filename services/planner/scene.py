@@ -1,0 +1,174 @@
+"""The planning scene of one request: the request's obstacles as Panda collision scenes.
+
+A request lists obstacles (spheres, capsules, boxes in panda_link0) by name. Three names mean
+something to the planner:
+
+- ``block``: the object being handed over. It is an obstacle for every motion except the last
+  few centimetres of the approach and the grasp itself, where the open fingers surround it.
+  It is never padded (padding it would forbid the grasp the fingers are sized for).
+- ``camera``: the depth camera. It is an obstacle like any other, and its position is the eye
+  of the line-of-sight check (PlanRequest has no camera field; see ``camera_position``).
+- ``table`` and every other name (hand, forearm, body...): plain obstacles.
+
+Every obstacle but the block is grown by ``padding_m`` (tracking noise of the body tracker and
+the calibration error of the camera). Three :class:`shared.panda.CollisionScene` objects are
+built per request, about a millisecond each: ``full`` (everything: the path to the standoff,
+the drop, joint goals), ``grasp`` (everything but the block: the grasp pose and the approach)
+and ``sight`` (only the camera-to-block sight line, without self pairs: the occlusion test).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+import coal
+
+from services.planner.geometry import pose_to_matrix
+from shared.messages import Box, Capsule, Obstacle, Sphere
+from shared.panda import CollisionScene, gripper_collision_objects, obstacle_shapes
+
+BLOCK = "block"
+"""Obstacle name of the object being handed over."""
+CAMERA = "camera"
+"""Obstacle name of the depth camera."""
+
+
+@dataclass
+class Primitives:
+    """Obstacles as shared.panda's primitive tuples, ready for a CollisionScene."""
+
+    spheres: list
+    capsules: list
+    boxes: list
+
+    def scene(self, include_self: bool = True) -> CollisionScene:
+        return CollisionScene(self.spheres, self.capsules, self.boxes, include_self=include_self)
+
+    def gripper_check(self) -> GripperCheck:
+        return GripperCheck(self)
+
+
+class GripperCheck:
+    """The gripper alone (hand and fingers, no arm) against the obstacles: a TCP pose whose
+    gripper already touches something needs no IK to be refused. Bounding spheres first, then
+    coal's exact test on the pairs that might touch."""
+
+    def __init__(self, prims: Primitives):
+        shapes = obstacle_shapes(prims.spheres, prims.capsules, prims.boxes)
+        self._objects = [coal.CollisionObject(shape, coal.Transform3s(T[:3, :3].copy(), T[:3, 3].copy()))
+                         for _, shape, T in shapes]
+        self._names = [name for name, _, _ in shapes]
+        for obj in self._objects:
+            obj.computeAABB()
+        self._request = coal.CollisionRequest()
+
+    def touches(self, T_tcp: np.ndarray, width: float) -> bool:
+        """True when the gripper with its TCP at T_tcp, open to ``width``, touches an obstacle."""
+        request = self._request
+        for part in gripper_collision_objects(T_tcp, width):
+            part.computeAABB()
+            box = part.getAABB()
+            for obj in self._objects:
+                if not box.overlap(obj.getAABB()):
+                    continue
+                if coal.collide(part, obj, request, coal.CollisionResult()):
+                    return True
+        return False
+
+
+def to_primitives(obstacles: list[Obstacle], padding: float = 0.0, skip: tuple[str, ...] = ()) -> Primitives:
+    """Message obstacles -> primitive tuples, each grown by ``padding`` (the block never is)."""
+    out = Primitives([], [], [])
+    for i, ob in enumerate(obstacles):
+        if ob.name in skip:
+            continue
+        pad = 0.0 if ob.name == BLOCK else padding
+        where = f"obstacle {i} ({ob.name or ob.kind})"
+        if isinstance(ob, Sphere):
+            out.spheres.append((_finite(ob.center, where), ob.radius + pad))
+        elif isinstance(ob, Capsule):
+            out.capsules.append((_finite(ob.a, where), _finite(ob.b, where), ob.radius + pad))
+        elif isinstance(ob, Box):
+            try:
+                T = pose_to_matrix(ob.pose)
+            except ValueError as exc:
+                raise ValueError(f"{where}: {exc}") from None
+            out.boxes.append((T, tuple(s + 2 * pad for s in ob.size)))
+        else:  # pydantic guarantees the union; a new kind must be taught here
+            raise ValueError(f"{where}: unknown obstacle kind {type(ob).__name__}")
+    return out
+
+
+def _finite(p, where: str) -> tuple[float, float, float]:
+    if not all(math.isfinite(c) for c in p):
+        raise ValueError(f"{where}: non-finite coordinates {tuple(p)}")
+    return tuple(float(c) for c in p)
+
+
+def obstacle_center(ob: Obstacle) -> np.ndarray:
+    """The centre of an obstacle (sphere centre, capsule midpoint, box centre)."""
+    if isinstance(ob, Sphere):
+        return np.array(ob.center, dtype=float)
+    if isinstance(ob, Capsule):
+        return 0.5 * (np.array(ob.a, dtype=float) + np.array(ob.b, dtype=float))
+    return np.array(ob.pose.position, dtype=float)
+
+
+def camera_position(request) -> np.ndarray | None:
+    """Where the camera's eye is: ``request.camera_position`` when the message has one, else
+    the centre of the obstacle named ``camera``, else None (no occlusion check possible)."""
+    explicit = getattr(request, "camera_position", None)
+    if explicit is not None:
+        return np.array(explicit, dtype=float)
+    for ob in request.obstacles:
+        if ob.name == CAMERA:
+            return obstacle_center(ob)
+    return None
+
+
+def sight_line(eye: np.ndarray, target: np.ndarray, margin: float, radius: float):
+    """The camera-to-block line of sight as a capsule (a, b, radius), stopping ``margin`` short
+    of the target (the open fingers around the block must not count as occluding it) and
+    ``radius`` + 5 cm short of the eye (the camera's own housing). None when too short."""
+    d = target - eye
+    length = float(np.linalg.norm(d))
+    start, stop = radius + 0.05, length - margin
+    if stop <= start:
+        return None
+    u = d / length
+    return (tuple(eye + start * u), tuple(eye + stop * u), radius)
+
+
+@dataclass
+class PlanScene:
+    """The three collision scenes of a request (see the module docstring)."""
+
+    full: CollisionScene
+    grasp: CollisionScene
+    sight: CollisionScene | None
+    """None when there is no camera or no block pose to look at."""
+    gripper_full: GripperCheck | None = None
+    """The gripper alone against everything (standoff pre-check)."""
+    gripper_grasp: GripperCheck | None = None
+    """The gripper alone against everything but the block (grasp pre-check)."""
+
+
+def build_scene(obstacles: list[Obstacle], padding: float, eye: np.ndarray | None = None,
+                target: np.ndarray | None = None, sight_margin: float = 0.06, sight_radius: float = 0.01) -> PlanScene:
+    """Build the request's scenes; raises ValueError naming a malformed obstacle."""
+    full = to_primitives(obstacles, padding)
+    has_block = any(ob.name == BLOCK for ob in obstacles)
+    grasp = to_primitives(obstacles, padding, skip=(BLOCK,)) if has_block else full
+    full_scene = full.scene()
+    grasp_scene = grasp.scene() if has_block else full_scene
+    sight = None
+    if eye is not None and target is not None:
+        line = sight_line(eye, target, sight_margin, sight_radius)
+        if line is not None:
+            sight = CollisionScene(capsules=[line], include_self=False)
+    gfull = full.gripper_check()
+    ggrasp = grasp.gripper_check() if has_block else gfull
+    return PlanScene(full_scene, grasp_scene, sight, gfull, ggrasp)

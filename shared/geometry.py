@@ -1,0 +1,58 @@
+"""Small rigid-body helpers shared by every process: quaternions (x, y, z, w) and 4x4 poses.
+
+One convention everywhere: quaternions are (x, y, z, w) as ROS and the messages carry them;
+a pose matrix ``T_a_b`` maps coordinates in frame b to frame a.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.messages import Pose
+
+
+def quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w), w >= 0, of rotation matrices (..., 3, 3)."""
+    R = np.asarray(R, dtype=float)
+    m = R.reshape(-1, 3, 3)
+    q = np.empty((len(m), 4))
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    w = np.sqrt(np.maximum(0.0, 1 + tr)) / 2
+    x = np.sqrt(np.maximum(0.0, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])) / 2
+    y = np.sqrt(np.maximum(0.0, 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2])) / 2
+    z = np.sqrt(np.maximum(0.0, 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2])) / 2
+    q[:, 0] = np.copysign(x, m[:, 2, 1] - m[:, 1, 2])
+    q[:, 1] = np.copysign(y, m[:, 0, 2] - m[:, 2, 0])
+    q[:, 2] = np.copysign(z, m[:, 1, 0] - m[:, 0, 1])
+    q[:, 3] = w
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def quat_matrix(q) -> np.ndarray:
+    """Rotation matrix of a quaternion (x, y, z, w); normalises it first."""
+    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def pose_matrix(pose: Pose) -> np.ndarray:
+    """4x4 transform of a :class:`~shared.messages.Pose`."""
+    T = np.eye(4)
+    T[:3, :3] = quat_matrix(pose.orientation)
+    T[:3, 3] = pose.position
+    return T
+
+
+def matrix_pose(T: np.ndarray) -> Pose:
+    """:class:`~shared.messages.Pose` of a 4x4 rigid transform."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"expected a finite 4x4 transform, got shape {T.shape}")
+    q = quat_xyzw(T[:3, :3])
+    return Pose(position=tuple(float(v) for v in T[:3, 3]), orientation=tuple(float(v) for v in q))

@@ -1,0 +1,116 @@
+"""Grasp candidates: ten rotations with standoffs, collision and occlusion outcomes."""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planner.candidates import (THETA_Y, THETA_Z, Candidate, candidate_poses, evaluate, simple_grasp)
+from services.planner.core import Planner
+from services.planner.geometry import matrix_to_pose
+from services.planner.handover_scenes import handover_request
+from services.planner.ik import IKSolver
+from services.planner.scene import build_scene, sight_line
+from shared.messages import Box, PlanRequest, Sphere
+from shared.panda import Q_HOME, tcp_pose
+
+
+def test_ten_rotations_with_correct_standoffs():
+    Tc = simple_grasp([0.5, 0.1, 0.3])
+    poses = candidate_poses(Tc, 0.12)
+    assert len(poses) == 10
+    assert {(round(ty, 6), round(tz, 6)) for ty, tz, _, _ in poses} == {
+        (round(ty, 6), round(tz, 6)) for ty in THETA_Y for tz in THETA_Z}
+    assert sorted(set(round(t, 6) for t in THETA_Y)) == sorted(round(x * math.pi / 8, 6) for x in (-2, -1, 0, 1, 2))
+    for ty, tz, Tg, Ts in poses:
+        np.testing.assert_allclose(Tg[:3, 3], Tc[:3, 3], atol=1e-12)  # rotation about the TCP
+        # the standoff is 12 cm back along the candidate's own approach axis, same orientation
+        np.testing.assert_allclose(Ts[:3, 3], Tg[:3, 3] - 0.12 * Tg[:3, 2], atol=1e-12)
+        np.testing.assert_allclose(Ts[:3, :3], Tg[:3, :3], atol=1e-12)
+        # the tilt is about the closing axis: the closing axis is unchanged up to the flip
+        assert abs(abs(Tg[:3, 1] @ Tc[:3, 1]) - 1) < 1e-9
+        assert math.isclose(math.acos(np.clip(Tg[:3, 2] @ Tc[:3, 2], -1, 1)), abs(ty), abs_tol=1e-9)
+
+
+def _single(req, index=7):
+    planner = Planner()
+    base = planner.base_grasp(req)
+    ty, tz, Tg, Ts = candidate_poses(base, planner.settings.standoff_m)[index]
+    scene = build_scene(list(req.obstacles), planner.settings.padding_m,
+                        _camera(req), np.array(req.object_pose.position))
+    return evaluate(Candidate(index, ty, tz, Tg, Ts), np.array(req.q_start), IKSolver(seed=0), scene), Tg, Ts
+
+
+def _camera(req):
+    from services.planner.scene import camera_position
+    return camera_position(req)
+
+
+def _feasible_request():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        req = handover_request(rng, "pinch-top")
+        res = Planner().plan(req)
+        if res.ok:
+            return req, res
+    raise AssertionError("no feasible handover scene in 20 draws")
+
+
+def test_an_obstacle_on_a_candidate_marks_it_in_collision():
+    req, res = _feasible_request()
+    k = res.chosen
+    cand = res.candidates[k]
+    assert cand.outcome == "ok"
+    # a ball on the chosen standoff pose, then on the wrist link above the grasp
+    stand = cand.standoff_pose.position
+    blocked = req.model_copy(update={"obstacles": list(req.obstacles) + [Sphere(name="ball", center=stand, radius=0.03)]})
+    out, _, _ = _single(blocked, k)
+    assert out.outcome == "in_collision", out.detail
+    out_free, _, _ = _single(req, k)
+    assert out_free.outcome == "ok", out_free.detail
+
+
+def test_occluding_candidates_are_rejected():
+    req, res = _feasible_request()
+    k = res.chosen
+    _, Tg, Ts = _single(req, k)
+    # a camera placed right behind the standoff, looking along the approach at the block:
+    # the arm stands in its line of sight
+    eye = Ts[:3, 3] - 0.35 * Tg[:3, 2]
+    cam = np.eye(4)
+    cam[:3, 3] = eye
+    obstacles = [o for o in req.obstacles if o.name != "camera"] + [Box(name="camera", pose=matrix_to_pose(cam), size=(0.02, 0.02, 0.02))]
+    out, _, _ = _single(req.model_copy(update={"obstacles": obstacles}), k)
+    assert out.outcome == "occludes_camera", out.detail
+
+
+def test_sight_line_stops_short_of_the_block():
+    a, b, r = sight_line(np.zeros(3), np.array([1.0, 0, 0]), 0.06, 0.01)
+    assert np.isclose(b[0], 0.94) and np.isclose(a[0], 0.06) and r == 0.01
+    assert sight_line(np.zeros(3), np.array([0.05, 0, 0]), 0.06, 0.01) is None
+
+
+def test_canonical_grasp_of_a_feasible_result_holds_the_block():
+    req, res = _feasible_request()
+    cand = res.candidates[res.chosen]
+    g = np.array(cand.grasp_pose.position)
+    assert np.linalg.norm(g - np.array(req.object_pose.position)) < 0.03
+    # the standoff is the configured distance back along the approach
+    assert math.isclose(np.linalg.norm(np.array(cand.standoff_pose.position) - g), Planner().settings.standoff_m, abs_tol=1e-6)
+
+
+def test_bad_requests_name_the_problem():
+    rng = np.random.default_rng(1)
+    req = handover_request(rng, "pinch-side")
+    p = Planner()
+    with pytest.raises(ValueError, match="empty-hand"):
+        p.plan(req.model_copy(update={"label": "waiting"}))
+    with pytest.raises(ValueError, match="needs label"):
+        p.plan(req.model_copy(update={"label": None}))
+    with pytest.raises(ValueError, match="hand_pose"):
+        p.plan(req.model_copy(update={"hand_pose": None}))
+    with pytest.raises(ValueError, match="joint 4"):
+        p.plan(req.model_copy(update={"q_start": (0, 0, 0, 0.5, 0, 1, 0)}))
+    far = req.object_pose.model_copy(update={"position": (0.1, 0.9, 0.3)})
+    with pytest.raises(ValueError, match="block"):
+        p.plan(req.model_copy(update={"object_pose": far}))

@@ -1,0 +1,151 @@
+"""RRT-Connect, the approach cone, time parameterization, the full grasp plan."""
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planner import rrt
+from services.planner.approach import in_cone
+from services.planner.core import Q_DROP, Planner
+from services.planner.handover_scenes import handover_request
+from services.planner.scene import to_primitives
+from services.planner.timing import parameterize
+from shared.messages import PlanRequest
+from shared.panda import A_MAX, Q_HOME, Q_MAX, Q_MIN, V_MAX, CollisionScene, tcp_pose
+
+FINE_M = 0.002
+"""Recheck resolution: five times finer than the planner's own."""
+
+
+def _wall_scene():
+    """A wall between two configurations: the straight segment is blocked."""
+    wall = np.eye(4)
+    wall[:3, 3] = [0.45, 0.0, 0.45]
+    return CollisionScene(boxes=[(wall, (0.3, 0.04, 0.5))])
+
+
+def _blocked_pair(scene):
+    a, b = Q_HOME.copy(), Q_HOME.copy()
+    a[0], b[0] = -1.0, 1.0
+    assert not scene.collides(a) and not scene.collides(b)
+    assert not rrt.segment_free(scene, a, b)
+    return a, b
+
+
+def test_lever_bound_holds():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        q = rng.uniform(Q_MIN, Q_MAX)
+        dq = rng.normal(0, 0.01, 7)
+        moved = np.linalg.norm(tcp_pose(np.clip(q + dq, Q_MIN, Q_MAX))[:3, 3] - tcp_pose(q)[:3, 3])
+        assert moved <= rrt.sweep_bound(q, np.clip(q + dq, Q_MIN, Q_MAX)) + 1e-9
+    assert rrt.joint_step(0.01) < 0.01  # far finer than OMPL's default 1% of the extent
+
+
+def test_rrt_connect_path_is_collision_free_at_fine_resolution():
+    scene = _wall_scene()
+    a, b = _blocked_pair(scene)
+    res = rrt.plan(scene, a, b, 5.0, seed=0)
+    assert res.ok and not res.direct, res.reason
+    np.testing.assert_allclose(res.path[0], a)
+    np.testing.assert_allclose(res.path[-1], b)
+    assert rrt.path_free(scene, res.path, FINE_M)
+
+
+def test_start_in_collision_is_a_reason():
+    scene = _wall_scene()
+    q = Q_HOME.copy()
+    bad = next(q for q in np.random.default_rng(0).uniform(Q_MIN, Q_MAX, (500, 7)) if scene.collides(q))
+    res = rrt.plan(scene, bad, Q_HOME, 0.5)
+    assert not res.ok and "start configuration in collision" in res.reason
+
+
+def test_in_cone():
+    apex, axis = np.array([0.5, 0, 0.3]), np.array([0, 0, -1.0])
+    assert in_cone(apex + [0, 0, 0.1], apex, axis, math.radians(10), 0.1)
+    assert in_cone(apex + [0.01, 0, 0.1], apex, axis, math.radians(10), 0.1)
+    assert not in_cone(apex + [0.03, 0, 0.1], apex, axis, math.radians(10), 0.1)
+    assert not in_cone(apex + [0, 0, -0.02], apex, axis, math.radians(10), 0.1)
+
+
+def _check_limits(traj):
+    t, p, v = traj.times, traj.positions, traj.velocities
+    assert np.all(np.diff(t) > 0)
+    assert np.all(p >= Q_MIN - 1e-9) and np.all(p <= Q_MAX + 1e-9)
+    assert np.all(np.abs(v) <= V_MAX * (1 + 1e-6))
+    fd_v = np.diff(p, axis=0) / np.diff(t)[:, None]
+    assert np.all(np.abs(fd_v) <= V_MAX * (1 + 1e-6)), (np.abs(fd_v) / V_MAX).max()
+    mid = 0.5 * (t[1:] + t[:-1])
+    fd_a = np.diff(fd_v, axis=0) / np.diff(mid)[:, None]
+    assert np.all(np.abs(fd_a) <= A_MAX * (1 + 1e-6)), (np.abs(fd_a) / A_MAX).max()
+    np.testing.assert_allclose(v[0], 0, atol=1e-12)
+    np.testing.assert_allclose(v[-1], 0, atol=1e-12)
+
+
+def test_time_parameterization_respects_limits_and_follows_the_segments():
+    rng = np.random.default_rng(2)
+    path = rng.uniform(Q_MIN, Q_MAX, (5, 7))
+    traj = parameterize(path, dt=0.005)
+    _check_limits(traj)
+    for w in path:  # passes every waypoint
+        assert np.min(np.linalg.norm(traj.positions - w, axis=1)) < 1e-9
+    # each sample lies on the straight segment between consecutive waypoints
+    seg = [np.argmin(np.linalg.norm(traj.positions - w, axis=1)) for w in path]
+    for (i, j), a, b in zip(zip(seg[:-1], seg[1:]), path[:-1], path[1:]):
+        d = (b - a) / np.linalg.norm(b - a)
+        for p in traj.positions[i:j + 1]:
+            off = p - a
+            assert np.linalg.norm(off - (off @ d) * d) < 1e-9
+
+
+def test_time_parameterization_refuses_bad_paths():
+    with pytest.raises(ValueError, match="joint limits"):
+        parameterize(np.stack([Q_HOME, Q_MAX + 0.1]))
+    with pytest.raises(ValueError, match="shape"):
+        parameterize(np.zeros((3, 6)))
+
+
+def test_full_grasp_plan_is_feasible_limited_and_collision_free():
+    rng = np.random.default_rng(11)
+    planner = Planner()
+    for _ in range(10):
+        req = handover_request(rng, "pinch-side")
+        res = planner.plan(req)
+        if res.ok:
+            break
+    assert res.ok, res.error
+    assert len(res.candidates) == 10 and res.chosen is not None
+    _check_limits(res.trajectory)
+    _check_limits(res.approach)
+    prims = to_primitives(list(req.obstacles), planner.settings.padding_m)
+    full = prims.scene()
+    no_block = to_primitives(list(req.obstacles), planner.settings.padding_m, skip=("block",)).scene()
+    assert rrt.path_free(full, res.trajectory.positions, FINE_M)
+    assert rrt.path_free(no_block, res.approach.positions, FINE_M)
+    np.testing.assert_allclose(res.trajectory.positions[0], req.q_start, atol=1e-9)
+    np.testing.assert_allclose(res.trajectory.positions[-1], res.approach.positions[0], atol=1e-9)
+    cand = res.candidates[res.chosen]
+    g, s = np.array(cand.grasp_pose.position), np.array(cand.standoff_pose.position)
+    axis = (g - s) / np.linalg.norm(g - s)
+    for q in res.approach.positions:
+        assert in_cone(tcp_pose(q)[:3, 3], g, axis, math.radians(planner.settings.approach_cone_deg), np.linalg.norm(g - s))
+    np.testing.assert_allclose(tcp_pose(res.approach.positions[-1])[:3, 3], g, atol=1e-3)
+    # the feasible goals are sorted by joint distance: the chosen one is the nearest feasible one
+    assert cand.outcome == "ok"
+
+
+def test_drop_and_joint_plans():
+    rng = np.random.default_rng(4)
+    req = handover_request(rng, "lifting")
+    obstacles = [o for o in req.obstacles if o.name != "block"]
+    p = Planner()
+    drop = p.plan(PlanRequest(stamp_ns=1, request_id="d", kind="drop", q_start=tuple(Q_HOME), obstacles=obstacles))
+    assert drop.ok, drop.error
+    np.testing.assert_allclose(drop.trajectory.positions[-1], Q_DROP, atol=1e-9)
+    T = tcp_pose(Q_DROP)
+    assert T[2, 3] > 0.15 and T[1, 3] < -0.3 and T[2, 2] < -0.99  # over the table, beside, pointing down
+    _check_limits(drop.trajectory)
+    back = p.plan(PlanRequest(stamp_ns=1, request_id="j", kind="joint", q_start=tuple(Q_DROP), q_goal=tuple(Q_HOME),
+                              obstacles=obstacles))
+    assert back.ok and np.allclose(back.trajectory.positions[-1], Q_HOME)

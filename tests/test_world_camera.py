@@ -1,0 +1,142 @@
+"""The simulated Kinect: modes, exact ray casting, noise statistics, invalid pixels, scenes."""
+
+import numpy as np
+import pytest
+
+from shared.taxonomy import GRASP_CLASSES
+from shared.handcrop import crop_hand
+from shared.world.camera import NFOV_UNBINNED, WFOV_2X2BINNED, Primitives, depth_mode, render_depth, sensor_noise
+from shared.world.hand import subject
+from shared.world.scene import TABLE_HEIGHT, random_scene
+
+
+def _plane(z: float) -> Primitives:
+    return Primitives(box_c=np.array([[0.0, 0.0, z + 0.01]]), box_R=np.eye(3)[None], box_h=np.array([[5.0, 5.0, 0.01]]))
+
+
+def test_modes_and_intrinsics():
+    i = NFOV_UNBINNED.intrinsics()
+    assert (i.width, i.height) == (640, 576)
+    assert np.isclose(2 * np.degrees(np.arctan(320 / i.fx)), 75.0) and np.isclose(2 * np.degrees(np.arctan(288 / i.fy)), 65.0)
+    w = WFOV_2X2BINNED.intrinsics()
+    assert (w.width, w.height) == (512, 512) and np.isclose(2 * np.degrees(np.arctan(256 / w.fx)), 120.0)
+    assert (WFOV_2X2BINNED.min_range, WFOV_2X2BINNED.max_range) == (0.25, 2.88)
+    with pytest.raises(ValueError, match="unknown depth mode"):
+        depth_mode("NFOV_2X2")
+
+
+def test_ray_casting_is_exact():
+    intr = NFOV_UNBINNED.intrinsics()
+    sphere = Primitives(cap_a=np.array([[0.0, 0.0, 1.0]]), cap_b=np.array([[0.0, 0.0, 1.0]]), cap_r=np.array([0.1]))
+    z = render_depth(sphere, intr)
+    v, u = int(round(intr.cy)), int(round(intr.cx))
+    assert abs(z[v, u] - 0.9) < 1e-4
+    # silhouette radius: the sphere's image is a disc of radius f * r / sqrt(d^2 - r^2)
+    hit = np.count_nonzero(z[v] > 0)
+    assert abs(hit - 2 * intr.fx * 0.1 / np.sqrt(1 - 0.01)) <= 2
+    cap = Primitives(cap_a=np.array([[-0.2, 0.0, 1.0]]), cap_b=np.array([[0.2, 0.0, 1.0]]), cap_r=np.array([0.02]))
+    zc = render_depth(cap, intr)
+    assert abs(zc[v, u] - 0.98) < 1e-4 and abs(zc[v, u + int(0.15 * intr.fx)] - 0.98) < 2e-3
+    ell = Primitives(ell_c=np.array([[0.0, 0.0, 2.0]]), ell_R=np.eye(3)[None], ell_r=np.array([[0.3, 0.2, 0.1]]))
+    assert abs(render_depth(ell, intr)[v, u] - 1.9) < 1e-4
+    # the nearest surface wins, and an ROI renders the same pixels as the full frame
+    both = Primitives.concat([sphere, _plane(1.5)])
+    full = render_depth(both, intr)
+    roi = render_depth(both, intr, roi=(200, 150, 400, 350))
+    assert np.array_equal(full[150:350, 200:400], roi)
+    assert abs(full[v, u] - 0.9) < 1e-4 and abs(full[10, 10] - 1.5) < 1e-4
+    with pytest.raises(ValueError, match="roi"):
+        render_depth(both, intr, roi=(0, 0, 700, 10))
+
+
+def _plane_std(z: float, rng) -> tuple[float, float]:
+    intr = NFOV_UNBINNED.intrinsics()
+    ideal = render_depth(_plane(z), intr, roi=(220, 188, 420, 388))
+    mm = sensor_noise(ideal, intr, NFOV_UNBINNED, rng, roi=(220, 188, 420, 388)).astype(float)
+    ok = mm > 0
+    return float(np.std(mm[ok] - z * 1000)), float(ok.mean())
+
+
+def test_noise_grows_with_distance_as_specified():
+    rng = np.random.default_rng(0)
+    near, valid_near = _plane_std(0.7, rng)
+    far, valid_far = _plane_std(2.5, rng)
+    # expected: sqrt(sigma^2 + 1/12 quantization), sigma = 0.5 mm + 1 mm/m beyond 0.5 m
+    assert abs(near - np.hypot(0.7, np.sqrt(1 / 12))) < 0.15
+    assert abs(far - np.hypot(2.5, np.sqrt(1 / 12))) < 0.25
+    assert far > 2.5 * near
+    assert 0.98 < valid_near <= 1.0 and 0.98 < valid_far <= 1.0  # only the random dropout
+
+
+def test_out_of_range_reads_zero():
+    intr = NFOV_UNBINNED.intrinsics()
+    rng = np.random.default_rng(1)
+    for z in (0.3, 4.2):
+        ideal = render_depth(_plane(z), intr, roi=(0, 0, 64, 64))
+        assert not sensor_noise(ideal, intr, NFOV_UNBINNED, rng, roi=(0, 0, 64, 64)).any()
+    ideal = render_depth(_plane(0.3), intr, roi=(0, 0, 64, 64))
+    assert sensor_noise(ideal, intr, WFOV_2X2BINNED, rng, roi=(0, 0, 64, 64)).any()  # 0.3 m is in the WFOV range
+
+
+def test_invalid_and_flying_pixels_at_discontinuities():
+    intr = NFOV_UNBINNED.intrinsics()
+    rng = np.random.default_rng(2)
+    fg = Primitives(box_c=np.array([[0.0, 0.0, 0.8]]), box_R=np.eye(3)[None], box_h=np.array([[0.1, 0.1, 0.01]]))
+    scene = Primitives.concat([fg, _plane(1.6)])
+    ideal = render_depth(scene, intr)
+    mm = sensor_noise(ideal, intr, NFOV_UNBINNED, rng).astype(int)
+    edge_u = int(round(intr.cx + intr.fx * 0.1 / 0.79))  # right silhouette of the front box
+    band = mm[200:380, edge_u - 1 : edge_u + 2]
+    interior = mm[250:330, 300:340]
+    assert (band == 0).mean() > 0.3  # many mixed pixels invalidated
+    assert (interior == 0).mean() < 0.02
+    flying = (band > 850) & (band < 1550)
+    assert flying.any()  # some left between the two surfaces
+    # grazing: a plane seen almost edge-on is mostly invalid
+    R = np.array([[1.0, 0, 0], [0, np.cos(1.52), -np.sin(1.52)], [0, np.sin(1.52), np.cos(1.52)]])
+    graze = Primitives(box_c=np.array([[0.0, 0.05, 1.2]]), box_R=R[None], box_h=np.array([[0.3, 0.5, 0.001]]))
+    g = sensor_noise(render_depth(graze, intr), intr, NFOV_UNBINNED, rng)
+    assert np.count_nonzero(g) < 0.2 * np.count_nonzero(render_depth(graze, intr))
+
+
+def test_same_seed_same_bytes():
+    a = random_scene(np.random.default_rng(5), subject(0, 0), "pinch-top", "right")
+    b = random_scene(np.random.default_rng(5), subject(0, 0), "pinch-top", "right")
+    ra = a.render(np.random.default_rng(6), roi=(100, 100, 400, 400))
+    rb = b.render(np.random.default_rng(6), roi=(100, 100, 400, 400))
+    assert ra.dtype == np.uint16 and ra.tobytes() == rb.tobytes()
+
+
+@pytest.mark.parametrize("label", GRASP_CLASSES)
+def test_every_class_renders_enough_points_at_working_distances(label):
+    rng = np.random.default_rng(100 + GRASP_CLASSES.index(label))
+    for side in ("right", "left"):
+        sc = random_scene(rng, subject(1, 2), label, side)
+        j = 15 if side == "right" else 8
+        hc = sc.joints_camera()[0][j]
+        assert 0.6 <= np.linalg.norm(hc) <= 1.5
+        i = sc.intrinsics
+        depth = np.zeros((i.height, i.width), np.uint16)
+        from shared.handcrop import crop_box
+
+        u0, v0, u1, v1 = crop_box(hc, i.fx, i.fy, i.cx, i.cy, i.width, i.height)
+        depth[v0:v1, u0:u1] = sc.render(rng, roi=(u0, v0, u1, v1))
+        crop = crop_hand(depth, i.fx, i.fy, i.cx, i.cy, hc)
+        assert crop.ok and crop.n_valid >= 200, (label, side, crop.n_valid)
+        # the held block is in the crop: points near its centre
+        T = sc.object_pose(side)
+        if T is not None:
+            oc = (sc.T_camera_base @ np.append(T[:3, 3], 1.0))[:3] - hc
+            assert np.min(np.linalg.norm(crop.points - oc, axis=1)) < 0.04
+
+
+def test_scene_frames_and_truth():
+    sc = random_scene(np.random.default_rng(3), subject(0, 1), "lifting", "right")
+    (t,) = sc.truth()
+    assert t["label"] == "lifting" and t["holding"] and len(t["object_pose"]) == 7
+    assert np.isclose(np.linalg.norm(t["object_pose"][3:]), 1.0)
+    assert t["hand_position"][2] > 0.0  # over the table top (z = 0)
+    assert sc.prims.box_c[:, 2].min() < -TABLE_HEIGHT + 0.01  # the floor is below the table
+    R = sc.T_base_camera[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    assert R[2, 1] < 0  # image rows go down in the world

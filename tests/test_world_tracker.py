@@ -1,0 +1,71 @@
+"""The simulated body tracker: joint order, the hand chain from the hand model, errors."""
+
+import numpy as np
+import pytest
+
+from shared.messages import Body
+from shared.world.hand import subject
+from shared.world.scene import random_scene
+from shared.body import JOINTS, Joint
+from shared.world.tracker import BodyTracker, TrackerModel, body_frame, track_scene
+
+
+def test_joint_order_is_azure_kinect():
+    assert len(JOINTS) == 32
+    expect = {"PELVIS": 0, "NECK": 3, "WRIST_LEFT": 7, "HAND_LEFT": 8, "HANDTIP_LEFT": 9, "THUMB_LEFT": 10, "WRIST_RIGHT": 14, "HAND_RIGHT": 15, "HANDTIP_RIGHT": 16, "THUMB_RIGHT": 17, "HIP_LEFT": 18, "FOOT_RIGHT": 25, "HEAD": 26, "NOSE": 27, "EAR_RIGHT": 31}
+    for name, i in expect.items():
+        assert Joint[name] == i and JOINTS[i] == name
+
+
+def test_hand_joints_match_the_hand_model_within_jitter():
+    sc = random_scene(np.random.default_rng(0), subject(0, 0), "on-open-palm", "right")
+    truth_cam, _ = sc.joints_camera()
+    T = sc.T_camera_base
+    st = sc.hands["right"]
+    kp = sc.hand_model.keypoints(st.pose.angles, "right")
+    for name, key in (("WRIST_RIGHT", "wrist"), ("HAND_RIGHT", "hand"), ("HANDTIP_RIGHT", "handtip"), ("THUMB_RIGHT", "thumb")):
+        p_base = st.T_base_wrist[:3, :3] @ kp[key] + st.T_base_wrist[:3, 3]
+        assert np.allclose(truth_cam[Joint[name]], T[:3, :3] @ p_base + T[:3, 3], atol=1e-9)
+    quiet = TrackerModel(error_start=0.0)
+    errs = []
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        tr = track_scene(sc, BodyTracker(rng, quiet))
+        errs.append(tr.positions - truth_cam)
+    errs = np.array(errs)
+    hand_err = np.linalg.norm(errs[:, [Joint.WRIST_RIGHT, Joint.HAND_RIGHT]], axis=2)
+    z = truth_cam[Joint.HAND_RIGHT, 2]
+    sigma = 0.002 + 0.002 * z
+    assert 0.5 * sigma < np.sqrt((hand_err**2).mean() / 3) < 1.5 * sigma  # a few millimetres
+    assert hand_err.max() < 8 * sigma
+
+
+def test_occasional_hand_misplacements_persist_and_lower_confidence():
+    sc = random_scene(np.random.default_rng(2), subject(0, 1), "waiting", "right")
+    tracker = BodyTracker(np.random.default_rng(3), TrackerModel(error_start=0.05))
+    errs, conf = [], []
+    for _ in range(600):
+        tr = track_scene(sc, tracker)
+        errs.append(tr.hand_error["right"])
+        conf.append(tr.confidence[Joint.HAND_RIGHT])
+    errs, conf = np.array(errs), np.array(conf)
+    on = errs > 0
+    assert 0.1 < on.mean() < 0.7
+    assert errs[on].min() >= 0.02 and errs[on].max() <= 0.05
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0])))[::2]
+    assert runs.mean() > 3  # episodes last several frames
+    assert (conf[on] == 1).any() and (conf[~on] == 2).all()
+
+
+def test_output_is_a_valid_body_message():
+    sc = random_scene(np.random.default_rng(4), subject(0, 2), "others", "left")
+    tr = track_scene(sc, BodyTracker(np.random.default_rng(5)))
+    assert tr.positions.dtype == np.float32 and tr.positions.shape == (32, 3)
+    assert tr.orientations.dtype == np.float32 and np.allclose(np.linalg.norm(tr.orientations, axis=1), 1, atol=1e-5)
+    assert tr.confidence.dtype == np.uint8 and tr.confidence.max() <= 2
+    body = tr.body(3)
+    assert isinstance(body, Body) and body.body_id == 3
+    frame = body_frame(tr, stamp_ns=10)
+    assert frame.bodies[0].positions.shape == (32, 3)
+    with pytest.raises(ValueError):
+        BodyTracker(np.random.default_rng(0)).track(np.zeros((31, 3)), np.zeros((31, 3, 3)))
