@@ -7,8 +7,8 @@ Every command reads the same settings as the services (``HANDOVER_`` environment
 from __future__ import annotations
 
 import json
-import threading
 import time
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -16,6 +16,8 @@ from rich.console import Console
 from rich.table import Table
 
 from services.cli_classifier import app as classifier_app
+from services.cli_planner import app as planner_app
+from services.cli_world import app as world_app
 from shared.runtime import stop_on_signals
 from shared.settings import Settings
 from shared.topics import SERVICES
@@ -30,6 +32,8 @@ app = typer.Typer(
 bus_app = typer.Typer(help="The message bus: measure it.", no_args_is_help=True)
 app.add_typer(bus_app, name="bus")
 app.add_typer(classifier_app, name="classifier")
+app.add_typer(world_app, name="world")
+app.add_typer(planner_app, name="planner")
 console = Console()
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]
@@ -160,35 +164,28 @@ def status(
 
 @app.command()
 def demo(
+    scenario: Annotated[str, typer.Option(help="The scenario to replay (`handover world scenarios`); recorded on first use into the cache.")] = "grasp-changes",
+    feed: Annotated[Optional[Path], typer.Option(help="Replay this recording instead.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the generated recording.")] = 0,
+    loop: Annotated[bool, typer.Option("--loop", help="Replay forever (Ctrl-C stops).")] = False,
     cell: CellOpt = None,
     base_port: PortOpt = None,
-    duration: Annotated[Optional[float], typer.Option(help="Stop after this many seconds (default: until Ctrl-C).")] = None,
 ) -> None:
-    """Run the whole system and show its status.
+    """Run the whole system on a recording: every service on loopback, the feed replayed at 30 fps.
 
-    The bundled recording and the services' cores arrive with their issues; until then the demo
-    starts every service (as `handover up`) and prints who is alive every few seconds.
+    Prints, once a second, what the camera plays and what the classifier says against the truth;
+    at the end, the per-class agreement. The executive, the robot and the panel join as their
+    issues land; until then their services run and report their status.
     """
-    from services.launcher import Launcher
+    from services.demo import run_demo
+    from shared.world.episodes import SCENARIOS
 
+    if feed is None and scenario not in SCENARIOS:
+        raise typer.BadParameter(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}", param_hint="--scenario")
+    if feed is not None and not feed.is_file():
+        raise typer.BadParameter(f"{feed}: no such file", param_hint="--feed")
     _configure_logging()
-    settings = _settings(cell, base_port)
-    launcher = Launcher(settings)
-    stop = stop_on_signals()
-    runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
-    runner.start()
-    deadline = None if duration is None else time.monotonic() + duration
-    try:
-        while not stop.is_set():
-            stop.wait(3.0)
-            if stop.is_set():
-                break
-            _print_status(_status_rows(settings, 1.0))
-            if deadline is not None and time.monotonic() >= deadline:
-                stop.set()
-    finally:
-        stop.set()
-        runner.join(timeout=10)
+    run_demo(_settings(cell, base_port), scenario, feed, seed, loop, console, stop_on_signals())
 
 
 @bus_app.command("bench")

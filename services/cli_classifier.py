@@ -62,6 +62,7 @@ def evaluate(
     feed: Annotated[Optional[Path], typer.Option(help="An MCAP feed with /handover/truth: runs the service's own crop.")] = None,
     model: Annotated[Optional[Path], typer.Option(help="The .onnx (default: the shipped model).")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="Confusion matrix + detection rate PNG.")] = None,
+    update_card: Annotated[bool, typer.Option("--update-card", help="Record the figures in the model card (accuracy.<source>).")] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Accuracy, per-class accuracy, confusion matrix (Fig. 6a) and object detection rate (Fig. 6b)."""
@@ -79,6 +80,14 @@ def evaluate(
         result = ev.evaluate_feed(net, feed)
     if plot:
         ev.plot_confusion(result, plot)
+    if update_card:
+        from services.classifier.model import card_path
+
+        key = "unseen_subjects" if data is not None else f"feed:{feed.name}"
+        card = dict(net.card)
+        card.setdefault("accuracy", {})[key] = {k: result[k] for k in ("n", "accuracy", "per_class", "detection_rate", "source")}
+        card_path(net.path).write_text(json.dumps(card, indent=1))
+        console.print(f"recorded under accuracy.{key} in {card_path(net.path)}")
     if as_json:
         print(json.dumps(result))
         return
@@ -90,3 +99,35 @@ def evaluate(
         table.add_row(c, str(result["counts"][c]), "-" if acc is None else f"{acc:.3f}", "-" if det is None else f"{det:.3f}")
     table.add_row("all", str(result["n"]), f"{result['accuracy']:.3f}", "")
     Console().print(table)
+
+
+@app.command()
+def bench(
+    model: Annotated[Optional[Path], typer.Option(help="The .onnx (default: the shipped model).")] = None,
+    feed: Annotated[Optional[Path], typer.Option(help="Recorded feed to classify (default: the bundled recording).")] = None,
+    frames: Annotated[int, typer.Option(min=10)] = 300,
+    as_json: JsonOpt = False,
+) -> None:
+    """Crop + inference per frame on one thread, throughput on two cores, onnxruntime vs eager torch.
+
+    Targets: p50 <= 10 ms per frame, >= 90 frames/s on two cores, onnxruntime >= 1.5x torch at
+    batch 1 and >= 2.5x at batch 8.
+    """
+    from services.classifier import bench as b
+    from services.classifier.model import DEFAULT_MODEL
+
+    r = b.run(model or DEFAULT_MODEL, feed or b.DEFAULT_FEED, frames)
+    if as_json:
+        print(json.dumps(r))
+        return
+    t = Table(title="classifier bench")
+    t.add_column("figure"), t.add_column("value"), t.add_column("target")
+    t.add_row("crop + inference p50, one thread", f"{r['one_thread']['p50_ms']:.2f} ms / frame", "<= 10 ms")
+    t.add_row("crop + inference p99, one thread", f"{r['one_thread']['p99_ms']:.2f} ms / frame", "")
+    t.add_row("throughput, two cores", f"{r['two_cores']['frames_per_s']:.0f} frames/s", ">= 90")
+    for k, target in (("batch1", 1.5), ("batch8", 2.5)):
+        n = r["network"][k]
+        torch_ms = "n/a (no torch)" if n["torch_ms"] is None else f"{n['torch_ms']:.2f} ms"
+        sp = "" if n["speedup"] is None else f" = {n['speedup']:.2f}x"
+        t.add_row(f"network {k}: onnxruntime vs torch", f"{n['onnxruntime_ms']:.2f} ms vs {torch_ms}{sp}", f">= {target}x")
+    Console().print(t)

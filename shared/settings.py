@@ -102,6 +102,7 @@ class Settings(BaseSettings):
     cell: str = Field(default="cell0", pattern=CELL_PATTERN, description="the workcell this process serves")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     heartbeat_s: float = Field(default=1.0, gt=0, description="ServiceStatus period")
+    cache_dir: Path | None = Field(default=None, description="generated feeds; default $XDG_CACHE_HOME/handover")
     bus: BusSettings = Field(default_factory=BusSettings)
     panel: PanelSettings = Field(default_factory=PanelSettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)

@@ -28,6 +28,7 @@ Frames: the camera's optical frame, x right, y down, z forward.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -144,13 +145,55 @@ def _sphere_bounds(c: np.ndarray, r: np.ndarray, intr: Intrinsics):
     return u0, u1, v0, v1
 
 
+def _ellipsoid_bounds(c: np.ndarray, R: np.ndarray, radii: np.ndarray, intr: Intrinsics):
+    """Exact pixel bounds of ellipsoids' images: the planes x = m z (and y = m z) through the
+    camera tangent to the ellipsoid, (n . c)^2 = n^T S n with S = R diag(r^2) R^T. An
+    ellipsoid not wholly in front of the camera (cz^2 <= S_zz) falls back to its bounding
+    sphere's bounds."""
+    if len(c) == 0:
+        return (np.zeros(0),) * 4
+    S = np.einsum("nij,nj,nkj->nik", R, radii * radii, R)
+    cz = c[:, 2]
+    a = cz * cz - S[:, 2, 2]
+    ok = (a > 1e-9) & (cz > 0)
+    out = []
+    for i, (f, cc) in enumerate(((intr.fx, intr.cx), (intr.fy, intr.cy))):
+        b = c[:, i] * cz - S[:, i, 2]
+        disc = np.sqrt(np.maximum(b * b - np.where(ok, a, 1.0) * (c[:, i] ** 2 - S[:, i, i]), 0.0))
+        den = np.where(ok, a, 1.0)
+        out += [f * (b - disc) / den + cc, f * (b + disc) / den + cc]
+    sph = _sphere_bounds(c, radii.max(axis=1), intr)
+    return tuple(np.where(ok, o, s) for o, s in zip(out, sph))
+
+
+_BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+
+
+def _box_bounds(c: np.ndarray, R: np.ndarray, half: np.ndarray, intr: Intrinsics):
+    """Pixel bounds of boxes' images: of their eight projected corners (the image of a convex
+    shape in front of the camera is the convex hull of its corners' images), or of the
+    bounding sphere when a corner is not in front of the camera."""
+    if len(c) == 0:
+        return (np.zeros(0),) * 4
+    corners = c[:, None, :] + np.einsum("nij,nkj->nki", R, _BOX_CORNERS[None] * half[:, None, :])  # (n, 8, 3)
+    z = corners[..., 2]
+    ok = (z > 1e-6).all(axis=1)
+    zs = np.where(ok[:, None], z, 1.0)
+    u = intr.fx * corners[..., 0] / zs + intr.cx
+    v = intr.fy * corners[..., 1] / zs + intr.cy
+    sph = _sphere_bounds(c, np.linalg.norm(half, axis=1), intr)
+    tight = (u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1))
+    return tuple(np.where(ok, t, s) for t, s in zip(tight, sph))
+
+
 def _bounds(p: Primitives, intr: Intrinsics):
-    """Pixel bounds of every primitive: capsules (as their two end spheres), ellipsoids and
-    boxes (as bounding spheres). Order: capsules, ellipsoids, boxes."""
+    """Pixel bounds of every primitive: capsules (the union of their end spheres' images, which
+    is exact: a capsule is the convex hull of its end spheres), ellipsoids (exact) and boxes
+    (their corners). Order: capsules, ellipsoids, boxes."""
     ua = _sphere_bounds(p.cap_a, p.cap_r, intr)
     ub = _sphere_bounds(p.cap_b, p.cap_r, intr)
-    ue = _sphere_bounds(p.ell_c, p.ell_r.max(axis=1) if len(p.ell_r) else np.zeros(0), intr)
-    ubx = _sphere_bounds(p.box_c, np.linalg.norm(p.box_h, axis=1) if len(p.box_h) else np.zeros(0), intr)
+    ue = _ellipsoid_bounds(p.ell_c, p.ell_R, p.ell_r, intr)
+    ubx = _box_bounds(p.box_c, p.box_R, p.box_h, intr)
     u0 = np.concatenate([np.minimum(ua[0], ub[0]), ue[0], ubx[0]])
     u1 = np.concatenate([np.maximum(ua[1], ub[1]), ue[1], ubx[1]])
     v0 = np.concatenate([np.minimum(ua[2], ub[2]), ue[2], ubx[2]])
@@ -159,43 +202,64 @@ def _bounds(p: Primitives, intr: Intrinsics):
 
 
 # --------------------------------------------------------------------------------------------
-# Ray-primitive intersections, batched over (ray, primitive) pairs. d: (n, 3), z of d = 1.
+# Ray-primitive intersections. Rays are (dx, dy, 1); for boxes and ellipsoids the per-pixel
+# terms are separable (a column term plus a row term), so they are formed on the (rows, cols)
+# grid by broadcasting instead of being gathered pixel by pixel.
 
 
-def _hit_capsules(dx, dy, a, b, r):
-    """Nearest positive hit of rays (dx, dy, 1) with capsules a-b of radius r (per pair)."""
-    dd = dx * dx + dy * dy + 1.0
+def _capsule_consts(a: np.ndarray, b: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Per-capsule terms of the ray-capsule quadratic that do not depend on the ray, (11, n):
+    ba (3), a (3), |ba|^2, -ba.a, the cylinder's constant term, and |c|^2 - r^2 of both end
+    spheres. Computed once per capsule, not once per (pixel, capsule) pair."""
     ba = b - a
-    baba = np.einsum("ij,ij->i", ba, ba)
-    bard = ba[:, 0] * dx + ba[:, 1] * dy + ba[:, 2]
-    da = a[:, 0] * dx + a[:, 1] * dy + a[:, 2]  # d . a
-    baoa = -np.einsum("ij,ij->i", ba, a)
-    aa = np.einsum("ij,ij->i", a, a)
+    baba = ba[:, 0] * ba[:, 0] + ba[:, 1] * ba[:, 1] + ba[:, 2] * ba[:, 2]
+    aba = a[:, 0] * ba[:, 0] + a[:, 1] * ba[:, 1] + a[:, 2] * ba[:, 2]
+    aa = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]
+    baoa = -aba
     rr = r * r
+    qc = baba * aa - baoa * baoa - rr * baba
+    return np.stack([ba[:, 0], ba[:, 1], ba[:, 2], a[:, 0], a[:, 1], a[:, 2], baba, baoa, qc, aa - rr, aa + 2 * aba + baba - rr])
+
+
+def _hit_capsules(dx, dy, k):
+    """Nearest positive hit of rays (dx, dy, 1) with capsules, per pair; ``k`` holds each
+    pair's :func:`_capsule_consts` column. The infinite cylinder contains the capsule, so a
+    ray that misses it misses the capsule, and its first hit is the capsule's when it lies
+    between the end planes; only the remaining pairs (near the ends) test the end spheres."""
+    ba0, ba1, ba2, a0, a1, a2, baba, baoa, qc, csa, csb = k
+    dd = dx * dx + dy * dy + 1.0
+    bard = ba0 * dx + ba1 * dy + ba2
+    da = a0 * dx + a1 * dy + a2  # d . a
     qa = baba * dd - bard * bard
     qb = -baba * da - baoa * bard
-    qc = baba * aa - baoa * baoa - rr * baba
     h = qb * qb - qa * qc
-    ok = (h >= 0) & (qa > 1e-12)
+    cyl = h >= 0
+    ok = cyl & (qa > 1e-12)
     with np.errstate(invalid="ignore", divide="ignore"):
         t = (-qb - np.sqrt(np.where(ok, h, 0.0))) / np.where(ok, qa, 1.0)
     y = baoa + t * bard
-    best = np.where(ok & (y > 0) & (y < baba) & (t > 0), t, np.inf)
-    for bs, cs in ((da, aa - rr), (da + bard, aa + 2 * np.einsum("ij,ij->i", a, ba) + baba - rr)):
-        hs = bs * bs - dd * cs
-        oks = hs >= 0
-        ts = (bs - np.sqrt(np.where(oks, hs, 0.0))) / dd
-        best = np.minimum(best, np.where(oks & (ts > 0), ts, np.inf))
+    body = ok & (y > 0) & (y < baba) & (t > 0)
+    best = np.where(body, t, np.inf)
+    rest = np.flatnonzero(cyl & ~body)
+    if len(rest):
+        ddr, dar = dd[rest], da[rest]
+        tb = best[rest]
+        for bs, cs in ((dar, csa[rest]), (dar + bard[rest], csb[rest])):
+            hs = bs * bs - ddr * cs
+            oks = hs >= 0
+            ts = (bs - np.sqrt(np.where(oks, hs, 0.0))) / ddr
+            tb = np.minimum(tb, np.where(oks & (ts > 0), ts, np.inf))
+        best[rest] = tb
     return best
 
 
-def _hit_ellipsoid(dx, dy, c, R, radii):
-    """Hits of rays (dx, dy, 1) with one ellipsoid."""
+def _hit_ellipsoid(rx, ry, c, R, radii):
+    """Hits of the ray grid rows ``ry`` x columns ``rx`` with one ellipsoid, (len(ry), len(rx))."""
     o = -(R.T @ c) / radii  # camera origin in the unit-sphere frame
     M = R.T / radii[:, None]
-    lx = M[:, 0][:, None] * dx + M[:, 1][:, None] * dy + M[:, 2][:, None]  # (3, n)
-    A = np.sum(lx * lx, axis=0)
-    B = o @ lx
+    lx = [(M[i, 0] * rx)[None, :] + (M[i, 1] * ry)[:, None] + M[i, 2] for i in range(3)]
+    A = lx[0] * lx[0] + lx[1] * lx[1] + lx[2] * lx[2]
+    B = o[0] * lx[0] + o[1] * lx[1] + o[2] * lx[2]
     C = o @ o - 1.0
     h = B * B - A * C
     ok = h >= 0
@@ -203,25 +267,22 @@ def _hit_ellipsoid(dx, dy, c, R, radii):
     return np.where(ok & (t > 0), t, np.inf)
 
 
-def _hit_box(dx, dy, c, R, half):
-    """Hits of rays (dx, dy, 1) with one box (slab method in the box frame)."""
+def _hit_box(rx, ry, c, R, half):
+    """Hits of the ray grid rows ``ry`` x columns ``rx`` with one box (slab method in the box
+    frame). A ray parallel to a slab gets 1/0 = inf, whose products with the slab's two
+    offsets are -inf/+inf inside it and equal infinities outside, which the min/max below
+    turn into "always" and "never" without a special case."""
     o = -(R.T @ c)
-    tmin = np.full(dx.shape, -np.inf)
-    tmax = np.full(dx.shape, np.inf)
+    tmin = tmax = None
     with np.errstate(divide="ignore", invalid="ignore"):
         for k in range(3):
-            dl = R[0, k] * dx + R[1, k] * dy + R[2, k]
-            inv = 1.0 / dl
+            inv = 1.0 / ((R[0, k] * rx)[None, :] + (R[1, k] * ry)[:, None] + R[2, k])
             t1 = (-half[k] - o[k]) * inv
             t2 = (half[k] - o[k]) * inv
             lo = np.minimum(t1, t2)
             hi = np.maximum(t1, t2)
-            par = dl == 0  # parallel to the slab: inside it or never
-            inside = abs(o[k]) <= half[k]
-            lo = np.where(par, -np.inf if inside else np.inf, lo)
-            hi = np.where(par, np.inf if inside else -np.inf, hi)
-            tmin = np.maximum(tmin, lo)
-            tmax = np.minimum(tmax, hi)
+            tmin = lo if tmin is None else np.maximum(tmin, lo)
+            tmax = hi if tmax is None else np.minimum(tmax, hi)
     return np.where((tmax >= tmin) & (tmin > 0), tmin, np.inf)
 
 
@@ -238,13 +299,28 @@ def _check_roi(roi, intr: Intrinsics):
     return u0, v0, u1, v1
 
 
-def _cast(p: Primitives, intr: Intrinsics, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
-    """Nearest hit depth on the pixel grid us x vs (rows vs, columns us); inf where none."""
+@lru_cache(maxsize=32)
+def _ray_table(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Ray slopes (u - cx)/fx of every column and (v - cy)/fy of every row, computed once per
+    set of intrinsics (read-only; every render slices them)."""
+    rx = (np.arange(intr.width, dtype=float) - intr.cx) / intr.fx
+    ry = (np.arange(intr.height, dtype=float) - intr.cy) / intr.fy
+    rx.setflags(write=False)
+    ry.setflags(write=False)
+    return rx, ry
+
+
+def _cast(p: Primitives, intr: Intrinsics, us: np.ndarray, vs: np.ndarray, rx: np.ndarray | None = None, ry: np.ndarray | None = None) -> np.ndarray:
+    """Nearest hit depth on the pixel grid us x vs (rows vs, columns us); inf where none.
+    ``rx``/``ry`` are the grid's ray slopes when the caller has them."""
     H, W = len(vs), len(us)
-    zbuf = np.full(H * W, np.inf)
+    zbuf = np.full((H, W), np.inf)
     n = len(p)
     if n == 0 or H == 0 or W == 0:
-        return zbuf.reshape(H, W)
+        return zbuf
+    if rx is None:
+        rx = (us - intr.cx) / intr.fx
+        ry = (vs - intr.cy) / intr.fy
     bu0, bu1, bv0, bv1 = _bounds(p, intr)
     # grid index ranges [i0, i1) of each primitive's box (us, vs are increasing)
     i0 = np.searchsorted(us, bu0, "left")
@@ -254,35 +330,34 @@ def _cast(p: Primitives, intr: Intrinsics, us: np.ndarray, vs: np.ndarray) -> np
     w = np.maximum(i1 - i0, 0)
     h = np.maximum(j1 - j0, 0)
     sizes = w * h
-    rx = (us - intr.cx) / intr.fx
-    ry = (vs - intr.cy) / intr.fy
     # capsules: every (pixel, capsule) pair of all bounding boxes in one batch
     nc = len(p.cap_r)
-    sel = np.nonzero(sizes[:nc] > 0)[0]
+    sel = np.flatnonzero(sizes[:nc] > 0)
     if len(sel):
         sz = sizes[sel]
         prim = np.repeat(sel, sz)
         local = np.arange(int(sz.sum())) - np.repeat(np.cumsum(sz) - sz, sz)
         ww = w[prim]
-        gi = i0[prim] + local % ww
-        gj = j0[prim] + local // ww
-        t = _hit_capsules(rx[gi], ry[gj], p.cap_a[prim], p.cap_b[prim], p.cap_r[prim])
-        hit = np.isfinite(t)
-        np.minimum.at(zbuf, (gj * W + gi)[hit], t[hit])
+        row = local // ww
+        gi = i0[prim] + (local - row * ww)
+        gj = j0[prim] + row
+        k = _capsule_consts(p.cap_a[sel], p.cap_b[sel], p.cap_r[sel])
+        t = _hit_capsules(rx[gi], ry[gj], k[:, np.repeat(np.arange(len(sel)), sz)])
+        hit = np.flatnonzero(t < np.inf)
+        np.minimum.at(zbuf.reshape(-1), gj[hit] * W + gi[hit], t[hit])
     # ellipsoids and boxes: few and large, one at a time over their pixel box
-    for k in np.nonzero(sizes[nc:] > 0)[0]:
-        g = nc + k
+    ne = len(p.ell_r)
+    for kk in np.flatnonzero(sizes[nc:] > 0):
+        g = nc + kk
         sub_u, sub_v = slice(i0[g], i1[g]), slice(j0[g], j1[g])
-        dx = np.broadcast_to(rx[sub_u][None, :], (j1[g] - j0[g], i1[g] - i0[g])).ravel()
-        dy = np.broadcast_to(ry[sub_v][:, None], (j1[g] - j0[g], i1[g] - i0[g])).ravel()
-        if k < len(p.ell_r):
-            t = _hit_ellipsoid(dx, dy, p.ell_c[k], p.ell_R[k], p.ell_r[k])
+        if kk < ne:
+            t = _hit_ellipsoid(rx[sub_u], ry[sub_v], p.ell_c[kk], p.ell_R[kk], p.ell_r[kk])
         else:
-            b = k - len(p.ell_r)
-            t = _hit_box(dx, dy, p.box_c[b], p.box_R[b], p.box_h[b])
-        view = zbuf.reshape(H, W)[sub_v, sub_u]
-        np.minimum(view, t.reshape(view.shape), out=view)
-    return zbuf.reshape(H, W)
+            b = kk - ne
+            t = _hit_box(rx[sub_u], ry[sub_v], p.box_c[b], p.box_R[b], p.box_h[b])
+        view = zbuf[sub_v, sub_u]
+        np.minimum(view, t, out=view)
+    return zbuf
 
 
 def _min_depth(p: Primitives) -> np.ndarray:
@@ -300,23 +375,26 @@ def render_depth(prims: Primitives, intr: Intrinsics, roi=None, coarse_beyond: f
     u0, v0, u1, v1 = _check_roi(roi, intr)
     us = np.arange(u0, u1, dtype=float)
     vs = np.arange(v0, v1, dtype=float)
+    rx_all, ry_all = _ray_table(intr)
+    rx, ry = rx_all[u0:u1], ry_all[v0:v1]
     if coarse_beyond is None:
-        z = _cast(prims, intr, us, vs)
+        z = _cast(prims, intr, us, vs, rx, ry)
     else:
         far = _min_depth(prims) > coarse_beyond
         nc, ne = len(prims.cap_r), len(prims.ell_r)
         near_p = prims.select(~far[:nc], ~far[nc : nc + ne], ~far[nc + ne :])
         far_p = prims.select(far[:nc], far[nc : nc + ne], far[nc + ne :])
-        z = _cast(near_p, intr, us, vs)
+        z = _cast(near_p, intr, us, vs, rx, ry)
         if len(far_p):
             s = 4
             cu = us[::s] + 0.5 * (s - 1)
             cv = vs[::s] + 0.5 * (s - 1)
             zc = _cast(far_p, intr, cu, cv)
             zc = np.repeat(np.repeat(zc, s, axis=0), s, axis=1)[: len(vs), : len(us)]
-            z = np.minimum(z, zc)
-    z = np.where(np.isfinite(z), z, 0.0)
-    return z.astype(np.float32)
+            np.minimum(z, zc, out=z)
+    out = z.astype(np.float32)
+    out[z == np.inf] = 0.0
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -346,9 +424,41 @@ class NoiseModel:
 AZURE_KINECT_NOISE = NoiseModel()
 
 
+@lru_cache(maxsize=32)
+def _ray_norm2(intr: Intrinsics) -> np.ndarray:
+    """|(rx, ry, 1)|^2 of every pixel's ray, once per set of intrinsics (read-only)."""
+    rx, ry = _ray_table(intr)
+    n2 = rx[None, :] * rx[None, :] + ry[:, None] * ry[:, None] + 1.0
+    n2.setflags(write=False)
+    return n2
+
+
+def _largest_jump(far: np.ndarray) -> np.ndarray:
+    """Per pixel, the depth step to the 4-neighbour (up, down, left, right; the image border
+    repeats itself) with the largest magnitude, signed (neighbour minus pixel); the first of
+    equal steps in that order wins."""
+    H, W = far.shape
+    dv = far[1:] - far[:-1]  # down-step of row i = dv[i], up-step of row i + 1 = -dv[i]
+    dh = far[:, 1:] - far[:, :-1]
+    jump = np.zeros_like(far)
+    jump[1:] = -dv
+    mag = np.abs(jump)
+    for d, sl in ((dv, np.s_[:-1]), (dh, np.s_[:, :-1]), (-dh, np.s_[:, 1:])):
+        j, m = jump[sl], mag[sl]
+        a = np.abs(d)
+        take = a > m
+        np.copyto(j, d, where=take)
+        np.copyto(m, a, where=take)
+    return jump
+
+
 def sensor_noise(z: np.ndarray, intr: Intrinsics, mode: DepthMode, rng: np.random.Generator, roi=None, noise: NoiseModel = AZURE_KINECT_NOISE) -> np.ndarray:
     """Turn an ideal depth image (metres, 0 = no return; the full image or ``roi``) into what
-    the sensor reports: uint16 millimetres, 0 = invalid."""
+    the sensor reports: uint16 millimetres, 0 = invalid.
+
+    Written for speed (it runs once per dataset sample): each image-sized quantity is formed
+    once, the discontinuity terms are evaluated only at the (few) discontinuity pixels, and the
+    per-ray norms come from a per-intrinsics cache."""
     z = np.asarray(z, dtype=np.float32)
     u0, v0, u1, v1 = _check_roi(roi, intr)
     if z.shape != (v1 - v0, u1 - u0):
@@ -356,30 +466,57 @@ def sensor_noise(z: np.ndarray, intr: Intrinsics, mode: DepthMode, rng: np.rando
     H, W = z.shape
     valid = z > 0
     far = np.where(valid, z, np.float32(100.0))  # no return reads as very far
-    pad = np.pad(far, 1, mode="edge")
-    nbs = (pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:])
-    jumps = np.stack([nb - far for nb in nbs])  # (4, H, W)
-    k = np.abs(jumps).argmax(axis=0)
-    jump = np.take_along_axis(jumps, k[None], 0)[0]
-    thr = noise.jump_abs + noise.jump_rel * np.minimum(far, far + jump)
-    edge = valid & (np.abs(jump) > thr)
-    # grazing angle from the local depth slope
-    pz = np.pad(np.where(valid, z, np.nan), 1, mode="edge")
-    gx = (pz[1:-1, 2:] - pz[1:-1, :-2]) * 0.5 * intr.fx / np.where(valid, z, 1.0)
-    gy = (pz[2:, 1:-1] - pz[:-2, 1:-1]) * 0.5 * intr.fy / np.where(valid, z, 1.0)
-    rx = ((np.arange(u0, u1) - intr.cx) / intr.fx)[None, :]
-    ry = ((np.arange(v0, v1) - intr.cy) / intr.fy)[:, None]
+    jump = _largest_jump(far)
+    # discontinuities: a neighbour farther or nearer than jump_abs + jump_rel * (nearer depth)
+    edge = np.abs(jump) > noise.jump_abs + noise.jump_rel * np.minimum(far, far + jump)
+    edge &= valid
+    # grazing angle from the local depth slope (central differences; one-sided at the border,
+    # undefined next to an invalid pixel)
+    zn = np.where(valid, z, np.float32(np.nan))
+    zd = np.where(valid, z, np.float32(1.0))
+    gx = np.empty_like(z)
+    gy = np.empty_like(z)
+    if W > 1:
+        gx[:, 1:-1] = zn[:, 2:] - zn[:, :-2]
+        gx[:, 0] = zn[:, 1] - zn[:, 0]
+        gx[:, -1] = zn[:, -1] - zn[:, -2]
+    else:
+        gx[:] = 0.0
+    if H > 1:
+        gy[1:-1] = zn[2:] - zn[:-2]
+        gy[0] = zn[1] - zn[0]
+        gy[-1] = zn[-1] - zn[-2]
+    else:
+        gy[:] = 0.0
+    gx *= np.float32(0.5 * intr.fx)
+    gx /= zd
+    gy *= np.float32(0.5 * intr.fy)
+    gy /= zd
+    rx_all, ry_all = _ray_table(intr)
+    rx, ry = rx_all[None, u0:u1], ry_all[v0:v1, None]
     with np.errstate(invalid="ignore"):
-        dot = np.abs(-gx * rx - gy * ry + 1.0)
-        cos_inc = dot / np.sqrt((gx * gx + gy * gy + 1.0) * (rx * rx + ry * ry + 1.0))
+        dot = np.abs(1.0 - gx * rx - gy * ry)
+        cos_inc = dot / np.sqrt((gx * gx + gy * gy + 1.0) * _ray_norm2(intr)[v0:v1, u0:u1])
     c0, c1 = np.cos(np.deg2rad(noise.grazing_start_deg)), np.cos(np.deg2rad(noise.grazing_full_deg))
-    p_graze = np.clip((c0 - np.nan_to_num(cos_inc, nan=1.0)) / (c0 - c1), 0.0, 1.0)
     u = rng.random((3, H, W), dtype=np.float32)
     out = z + rng.standard_normal((H, W), dtype=np.float32) * (noise.sigma0 + noise.sigma_slope * np.maximum(z - 0.5, 0.0))
-    fly = edge & (u[0] >= noise.edge_invalid) & (u[0] < noise.edge_invalid + noise.edge_flying) & (far + jump < 50.0)
-    out = np.where(fly, z + jump * (0.15 + 0.7 * u[1]), out)
-    bad = ~valid | (edge & (u[0] < noise.edge_invalid)) | (u[2] < p_graze) | (u[2] > 1.0 - noise.dropout)
-    bad |= edge & ~fly & (far + jump >= 50.0) & (u[0] < noise.edge_invalid + noise.edge_flying)
+    # grazing (NaN slopes compare false: no grazing loss next to an invalid pixel) and dropout
+    with np.errstate(invalid="ignore"):
+        bad = (u[2] < (c0 - cos_inc) / (c0 - c1)) | (u[2] > 1.0 - noise.dropout)
+    bad |= ~valid
+    # discontinuity pixels: invalid, flying (between the two surfaces) or kept
+    e = np.flatnonzero(edge)
+    if len(e):
+        ue = u[0].reshape(-1)[e]
+        je = jump.reshape(-1)[e]
+        other_valid = far.reshape(-1)[e] + je < 50.0
+        fly = (ue >= noise.edge_invalid) & (ue < noise.edge_invalid + noise.edge_flying)
+        kill = (ue < noise.edge_invalid) | (fly & ~other_valid)
+        fly &= other_valid
+        f = e[fly]
+        out.reshape(-1)[f] = z.reshape(-1)[f] + je[fly] * (0.15 + 0.7 * u[1].reshape(-1)[f])
+        bad.reshape(-1)[e[kill]] = True
     mm = np.rint(out * 1000.0)
     bad |= (mm < mode.min_range * 1000.0) | (mm > mode.max_range * 1000.0)
-    return np.where(bad, 0, mm).astype(np.uint16)
+    mm[bad] = 0
+    return mm.astype(np.uint16)

@@ -43,6 +43,7 @@ data split by subject behaves like the paper's split.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,6 +75,8 @@ JOINT_LIMITS: np.ndarray = np.deg2rad(_LIMITS_DEG)
 JOINT_LIMITS.setflags(write=False)
 
 SIDES: tuple[str, ...] = ("left", "right")
+_POSED_CACHE = 8
+"""Postures :meth:`HandModel.posed` remembers per hand model."""
 
 # Segment proportions of the right hand, as fractions of hand length (x) or breadth (y).
 _MCP_X = np.array([0.0, 0.455, 0.47, 0.455, 0.42])  # fingers' MCP joint centres, x / HL
@@ -255,6 +258,25 @@ class HandModel:
         self.wrist_radius = 0.56 * t
         self.thenar_c = np.array([0.19 * HL, -0.21 * HB, 0.06 * t])
         self.thenar_r = 0.50 * t
+        self._posed: OrderedDict[tuple[bytes, str], tuple[HandSkin, dict[str, np.ndarray]]] = OrderedDict()
+
+    def posed(self, angles: np.ndarray, side: str = "right") -> tuple[HandSkin, dict[str, np.ndarray]]:
+        """``(skin(angles, side), keypoints(angles, side))``, memoized over the last few
+        postures, with read-only arrays. Why: a dataset take renders one posture in many
+        views and the idle hand is always the same rest posture, so the forward kinematics
+        and skin of a scene's two hands are nearly always already known."""
+        key = (np.ascontiguousarray(angles, dtype=float).tobytes(), check_side(side))
+        hit = self._posed.get(key)
+        if hit is not None:
+            self._posed.move_to_end(key)
+            return hit
+        skin, kp = self.skin(angles, side), self.keypoints(angles, side)
+        for arr in (skin.a, skin.b, skin.r, skin.sphere_c, skin.sphere_r, *kp.values()):
+            arr.setflags(write=False)
+        self._posed[key] = (skin, kp)
+        if len(self._posed) > _POSED_CACHE:
+            self._posed.popitem(last=False)
+        return skin, kp
 
     # ---------------------------------------------------------------------------------------
     def clip(self, angles: np.ndarray) -> np.ndarray:

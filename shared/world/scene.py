@@ -17,6 +17,7 @@ animate a person, wrist poses and classes over time). Everything is deterministi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,7 +65,8 @@ class Person:
     yaw: float = np.pi
 
     def R(self) -> np.ndarray:
-        return rot_z(self.yaw)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)  # rot_z(yaw), without its array plumbing
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
     def T(self) -> np.ndarray:
         """base_from_person: the person frame P (x forward, y left, z up) at floor level."""
@@ -103,7 +105,15 @@ class Scene:
 
     @property
     def T_camera_base(self) -> np.ndarray:
-        return np.linalg.inv(self.T_base_camera)
+        """camera_from_base. Every render and every tracked frame needs it, so the inverse is
+        kept (keyed by the bytes of ``T_base_camera``, so editing or replacing that matrix
+        still gives the right answer) and a copy returned."""
+        key = self.T_base_camera.tobytes()
+        cached = self.__dict__.get("_T_camera_base")
+        if cached is None or cached[0] != key:
+            cached = (key, np.linalg.inv(self.T_base_camera))
+            self.__dict__["_T_camera_base"] = cached
+        return cached[1].copy()
 
     def camera_prims(self) -> Primitives:
         return self.prims.transformed(self.T_camera_base)
@@ -163,36 +173,54 @@ class Scene:
 # Body
 
 
+def _norm(v: np.ndarray) -> float:
+    """|v| of a 3-vector, as ``np.linalg.norm`` computes it (sqrt of the dot product), without
+    its per-call overhead (scenes are built once per dataset sample)."""
+    return math.sqrt(v @ v)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors, the same products as ``np.cross``, without its overhead."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+_PHI = np.linspace(-np.pi, np.pi, 48, endpoint=False)
+_COS_PHI, _SIN_PHI = np.cos(_PHI)[:, None], np.sin(_PHI)[:, None]
+
+
 def _elbow(shoulder, wrist, l1, l2, x_hand, outward, down) -> np.ndarray:
     """Elbow on the circle of two-link solutions that keeps the wrist least bent, the elbow
     low and slightly out from the body."""
     v = wrist - shoulder
-    d = float(np.linalg.norm(v))
+    d = _norm(v)
     if d > l1 + l2 - 1e-4 or d < abs(l1 - l2) + 1e-4:
         raise ValueError(f"wrist {d:.3f} m from the shoulder is out of the arm's reach ({abs(l1 - l2):.3f}-{l1 + l2:.3f} m)")
     n = v / d
     a = (l1 * l1 - l2 * l2 + d * d) / (2 * d)
-    rho = np.sqrt(max(l1 * l1 - a * a, 0.0))
+    rho = math.sqrt(max(l1 * l1 - a * a, 0.0))
     c = shoulder + n * a
     u = down - (down @ n) * n
-    if np.linalg.norm(u) < 1e-6:
+    if _norm(u) < 1e-6:
         u = outward - (outward @ n) * n
-    u /= np.linalg.norm(u)
-    w = np.cross(n, u)
-    phi = np.linspace(-np.pi, np.pi, 48, endpoint=False)
-    E = c + rho * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
+    u /= _norm(u)
+    w = _cross(n, u)
+    E = c + rho * (_COS_PHI * u + _SIN_PHI * w)
     f = (wrist - E) / l2
     score = 1.5 * (f @ x_hand) + 0.8 * ((E - c) @ down) / max(rho, 1e-6) + 0.3 * ((E - c) @ outward) / max(rho, 1e-6)
     return E[int(np.argmax(score))]
 
 
 def _frame_along(x: np.ndarray, hint: np.ndarray) -> np.ndarray:
-    x = x / np.linalg.norm(x)
+    x = x / _norm(x)
     z = hint - (hint @ x) * x
-    if np.linalg.norm(z) < 1e-6:
-        z = np.cross(x, [0.0, 1.0, 0.0] if abs(x[1]) < 0.9 else [1.0, 0.0, 0.0])
-    z /= np.linalg.norm(z)
-    return np.stack([x, np.cross(z, x), z], axis=1)
+    if _norm(z) < 1e-6:
+        z = _cross(x, np.array([0.0, 1.0, 0.0] if abs(x[1]) < 0.9 else [1.0, 0.0, 0.0]))
+    z /= _norm(z)
+    return np.stack([x, _cross(z, x), z], axis=1)
+
+
+_REST_R = {s: _frame_along(np.array([0.1, 0.0, -1.0]), np.array([0.0, -s, 0.0])) for s in (1.0, -1.0)}
+"""The hanging hand's orientation in the person frame, per side (+1 left, -1 right)."""
 
 
 def rest_wrist(subj: Subject, person: Person, side: str) -> np.ndarray:
@@ -202,11 +230,16 @@ def rest_wrist(subj: Subject, person: Person, side: str) -> np.ndarray:
     P = person.T()
     sh = np.array([0.0, s * dims.shoulder_half_width, dims.shoulder_height])
     wrist_p = sh + np.array([0.06, s * 0.04, -0.96 * (dims.upper_arm + dims.forearm)])
-    R_p = _frame_along(np.array([0.1, 0.0, -1.0]), np.array([0.0, -s, 0.0]))
+    R_p = _REST_R[s]
     T = np.eye(4)
     T[:3, :3] = P[:3, :3] @ R_p
     T[:3, 3] = P[:3, :3] @ wrist_p + P[:3, 3]
     return T
+
+
+_UP = np.array([0.0, 0.0, 1.0])
+_REST_ANGLES = np.zeros((5, 4))
+_REST_ANGLES.setflags(write=False)
 
 
 def compose(
@@ -255,61 +288,56 @@ def compose(
         local[f"KNEE_{s_name}"] = (0.02, s * dims.hip_half_width, dims.knee_height)
         local[f"ANKLE_{s_name}"] = (0.0, s * dims.hip_half_width, 0.039 * S)
         local[f"FOOT_{s_name}"] = (0.13, s * (dims.hip_half_width + 0.01), 0.02)
-    for name, p in local.items():
-        joints[_J[name]] = to_base(p)
+    joints[[_J[name] for name in local]] = to_base(list(local.values()))
 
-    caps_a, caps_b, caps_r = [], [], []
+    # capsules collected as blocks (a (n, 3), b (n, 3), r (n,)) and stacked once
+    blk_a: list[np.ndarray] = []
+    blk_b: list[np.ndarray] = []
+    blk_r: list[np.ndarray] = []
 
-    def cap(a, b, r):
-        caps_a.append(np.asarray(a, dtype=float))
-        caps_b.append(np.asarray(b, dtype=float))
-        caps_r.append(float(r))
+    def caps(a, b, r):
+        blk_a.append(np.asarray(a, dtype=float).reshape(-1, 3))
+        blk_b.append(np.asarray(b, dtype=float).reshape(-1, 3))
+        blk_r.append(np.asarray(r, dtype=float).reshape(-1))
 
     boxes_c, boxes_R, boxes_h = [], [], []
-    up = np.array([0.0, 0.0, 1.0])
+    up = _UP
     for side in ("left", "right"):
         s_name = side.upper()
         st = hands.get(side)
         T_w = st.T_base_wrist if st is not None else rest_wrist(subj, person, side)
-        angles = st.pose.angles if st is not None else np.zeros((5, 4))
+        angles = st.pose.angles if st is not None else _REST_ANGLES
         Rw, wrist = T_w[:3, :3], T_w[:3, 3]
         shoulder = joints[_J[f"SHOULDER_{s_name}"]]
         outward = Rp[:, 1] * (1.0 if side == "left" else -1.0)
         elbow = _elbow(shoulder, wrist, dims.upper_arm, dims.forearm, Rw[:, 0], outward, -up)
+        skin_w, kp = hand.posed(angles, side)
+        j_hand = [_J[f"{jn}_{s_name}"] for jn in ("WRIST", "HAND", "HANDTIP", "THUMB")]
         joints[_J[f"ELBOW_{s_name}"]] = elbow
-        joints[_J[f"WRIST_{s_name}"]] = wrist
-        kp = hand.keypoints(angles, side)
-        joints[_J[f"HAND_{s_name}"]] = Rw @ kp["hand"] + wrist
-        joints[_J[f"HANDTIP_{s_name}"]] = Rw @ kp["handtip"] + wrist
-        joints[_J[f"THUMB_{s_name}"]] = Rw @ kp["thumb"] + wrist
-        for jn in ("WRIST", "HAND", "HANDTIP", "THUMB"):
-            joint_R[_J[f"{jn}_{s_name}"]] = Rw
+        joints[j_hand[0]] = wrist
+        joints[j_hand[1:]] = np.stack([kp["hand"], kp["handtip"], kp["thumb"]]) @ Rw.T + wrist
+        joint_R[j_hand] = Rw
         joint_R[_J[f"ELBOW_{s_name}"]] = _frame_along(wrist - elbow, up)
         joint_R[_J[f"SHOULDER_{s_name}"]] = _frame_along(elbow - shoulder, up)
         # arm skin
-        cap(shoulder, elbow, 0.045)
-        f = (elbow - wrist) / np.linalg.norm(elbow - wrist)
+        f = (elbow - wrist) / _norm(elbow - wrist)
         mid = wrist + 0.45 * (elbow - wrist)
-        cap(wrist + 0.012 * f, mid, 0.028)
-        cap(mid, elbow, 0.038)
-        # hand skin and block
-        skin = hand.skin(angles, side).transformed(T_w)
-        for a, b, r in zip(skin.a, skin.b, skin.r):
-            cap(a, b, r)
-        for c, r in zip(skin.sphere_c, skin.sphere_r):
-            cap(c, c, r)
+        caps(np.stack([shoulder, wrist + 0.012 * f, mid]), np.stack([elbow, mid, elbow]), (0.045, 0.028, 0.038))
+        # hand skin (capsules, then the thenar sphere as a zero-length capsule) and block
+        skin = skin_w.transformed(T_w)
+        caps(skin.a, skin.b, skin.r)
+        caps(skin.sphere_c, skin.sphere_c, skin.sphere_r)
         if st is not None and st.pose.block is not None:
             Tb = T_w @ st.pose.block.pose()
             boxes_c.append(Tb[:3, 3])
             boxes_R.append(Tb[:3, :3])
             boxes_h.append(st.pose.block.half)
     # torso, head, legs
-    for s_name in ("LEFT", "RIGHT"):
-        cap(joints[_J[f"HIP_{s_name}"]], joints[_J[f"KNEE_{s_name}"]], 0.068)
-        cap(joints[_J[f"KNEE_{s_name}"]], joints[_J[f"ANKLE_{s_name}"]], 0.05)
-        cap(joints[_J[f"ANKLE_{s_name}"]], joints[_J[f"FOOT_{s_name}"]], 0.04)
-        cap(joints[_J[f"CLAVICLE_{s_name}"]], joints[_J[f"SHOULDER_{s_name}"]], 0.05)
-    cap(joints[_J["NECK"]], to_base((0.01, 0.0, 0.88 * S)), 0.055)
+    leg = [(f"HIP_{s}", f"KNEE_{s}", f"ANKLE_{s}", f"CLAVICLE_{s}") for s in ("LEFT", "RIGHT")]
+    ia = [_J[n] for h, k, a, c in leg for n in (h, k, a, c)]
+    ib = [_J[n] for h, k, a, c in leg for n in (k, a, f"FOOT_{h[4:]}", f"SHOULDER_{h[4:]}")]
+    caps(joints[ia], joints[ib], (0.068, 0.05, 0.04, 0.05) * 2)
+    caps(joints[_J["NECK"]], to_base((0.01, 0.0, 0.88 * S)), 0.055)
     ell_c = [to_base((0.0, 0.0, 0.675 * S)), to_base((0.0, 0.0, dims.hip_height + 0.02)), joints[_J["HEAD"]]]
     ell_r = [
         (dims.torso_half_depth, 0.92 * dims.shoulder_half_width, 0.15 * S),
@@ -330,7 +358,7 @@ def compose(
     boxes_R.append(Rp)
     boxes_h.append(np.array([0.01, 4.0, 1.5]))
     prims = Primitives(
-        np.array(caps_a), np.array(caps_b), np.array(caps_r),
+        np.concatenate(blk_a), np.concatenate(blk_b), np.concatenate(blk_r),
         np.array(ell_c), np.array(ell_R), np.array(ell_r, dtype=float),
         np.array(boxes_c), np.array(boxes_R), np.array(boxes_h, dtype=float),
     )  # fmt: skip

@@ -87,6 +87,22 @@ def _random_rotation_small(rng, deg: float) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
+def _random_rotations_small(rng, deg: float, n: int) -> np.ndarray:
+    """``n`` draws of :func:`_random_rotation_small` at once, (n, 3, 3): the same normal draws
+    in the same order (one batch of n x 3), the same Rodrigues formula, one numpy pass instead
+    of n small ones (a tracked frame jitters all 32 joints)."""
+    w = rng.normal(0.0, deg * np.pi / 180.0, (n, 3))
+    th = np.sqrt(np.einsum("ij,ij->i", w, w))
+    small = th < 1e-12
+    k = w / np.where(small, 1.0, th)[:, None]
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    R = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
+    R[small] = np.eye(3)
+    return R
+
+
 class BodyTracker:
     """Stateful tracker: misplacement episodes persist over consecutive frames. For
     independent samples (a dataset) create one per sample with ``stationary=True``, which
@@ -144,7 +160,7 @@ class BodyTracker:
             if depth_range is not None:
                 out |= (joints_cam[:, 2] < depth_range[0]) | (joints_cam[:, 2] > depth_range[1])
             conf[out] = CONFIDENCE_NONE
-        R = np.stack([_random_rotation_small(rng, m.orientation_jitter_deg) @ Rj for Rj in joint_R_cam])
+        R = _random_rotations_small(rng, m.orientation_jitter_deg, len(joint_R_cam)) @ np.asarray(joint_R_cam, dtype=float)
         return Tracked(pos.astype(np.float32), quat_xyzw(R).astype(np.float32), conf, errors)
 
 

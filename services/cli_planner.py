@@ -1,0 +1,70 @@
+"""``handover planner ...``: benchmark the motion planner, generate MotionBenchMaker-style sets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+from tqdm import tqdm
+
+app = typer.Typer(help="The motion planner: benchmarks and MoveIt-format problem sets.", no_args_is_help=True)
+console = Console(stderr=True)
+
+
+def _bar(desc: str):
+    bar = tqdm(desc=desc, unit="problem")
+
+    def progress(done: int, total: int, *_):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    return bar, progress
+
+
+@app.command()
+def bench(
+    mbm: Annotated[Optional[Path], typer.Option(help="A folder of problem sets (sceneNNNN.yaml + requestNNNN.yaml per sub-folder).")] = None,
+    n: Annotated[int, typer.Option(min=1, help="Handover scenes to plan (without --mbm).")] = 100,
+    seed: int = 0,
+    time_limit: Annotated[float, typer.Option(help="Seconds per MBM problem.")] = 1.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Handover scenes (goals + RRT-Connect to the standoff; targets p50 <= 50 ms, p95 <= 200 ms), or with --mbm
+    every MoveIt problem pair (target >= 99 % solved within 1 s)."""
+    from services.planner import bench as b
+
+    bar, progress = _bar("mbm" if mbm else "handover scenes")
+    if mbm is not None:
+        if not mbm.is_dir():
+            raise typer.BadParameter(f"{mbm}: no such directory", param_hint="--mbm")
+        result = b.run_mbm(mbm, time_limit, progress=progress)
+    else:
+        result = b.run_handover(n, seed, progress=progress)
+    bar.close()
+    if as_json:
+        print(json.dumps(result))
+        return
+    t = Table(title="planner bench")
+    t.add_column("what"), t.add_column("value")
+    for k, v in result.items():
+        t.add_row(k, json.dumps(v) if isinstance(v, (dict, list)) else str(v))
+    Console().print(t)
+
+
+@app.command("mbm-generate")
+def mbm_generate(
+    out: Annotated[Path, typer.Option(help="Folder to write <set>/sceneNNNN.yaml + requestNNNN.yaml into.")],
+    per_set: Annotated[int, typer.Option(min=1)] = 25,
+    seed: int = 0,
+) -> None:
+    """Generate MotionBenchMaker-style Panda problem sets (table_pick, shelf, box, cage) in MoveIt's YAML format."""
+    from services.planner import mbm
+
+    bar = tqdm(desc="problems", unit="problem")
+    counts = mbm.generate(out, per_set, seed=seed, progress=lambda *_: bar.update(1))
+    bar.close()
+    console.print(f"wrote {sum(counts.values())} problems to {out}: {counts}")

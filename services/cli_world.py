@@ -1,0 +1,125 @@
+"""``handover world ...``: datasets, recorded feeds and pictures from the simulated world."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(help="The simulated world: hands holding blocks, a simulated Azure Kinect, datasets and feeds.", no_args_is_help=True)
+console = Console(stderr=True)
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+
+
+@app.command()
+def dataset(
+    out: Annotated[Path, typer.Option(help="Directory for the shards and manifest.json.")],
+    subjects: Annotated[int, typer.Option(min=1, help="Subjects 0..N-1 of the population (one fixed draw each).")] = 8,
+    per_class: Annotated[int, typer.Option(min=1, help="Crops per subject, hand and class.")] = 100,
+    seed: Annotated[int, typer.Option(help="Population and sampling seed: the same seed gives the same bytes.")] = 0,
+    first_subject: Annotated[int, typer.Option(min=0, help="Start at this subject index (held-out test subjects).")] = 0,
+    points: Annotated[int, typer.Option(min=16, help="Points per crop.")] = 512,
+    workers: Annotated[int, typer.Option(min=1)] = 2,
+) -> None:
+    """Labelled hand crops, cut around the tracked hand exactly as the classifier cuts them at run time."""
+    from shared.world.dataset import make_dataset
+
+    ids = list(range(first_subject, first_subject + subjects))
+    s = make_dataset(out, subjects=ids, per_class=per_class, seed=seed, n_points=points, workers=workers, progress=True)
+    console.print(f"{s['samples']} crops in {s['shards']} shards at {s['samples_per_s']:.0f} samples/s -> {out}")
+    print(json.dumps(s))
+
+
+@app.command()
+def bench(
+    n: Annotated[int, typer.Option(min=50, help="About this many samples.")] = 3000,
+    workers: Annotated[int, typer.Option(min=1)] = 2,
+    as_json: JsonOpt = False,
+) -> None:
+    """Dataset throughput on the real code path (target >= 300 samples/s on two cores)."""
+    from shared.world.dataset import benchmark
+
+    r = benchmark(n, 0, workers)
+    r["target_samples_per_s"] = 300
+    r["meets_target"] = r["samples_per_s"] >= 300
+    if as_json:
+        print(json.dumps(r))
+        return
+    t = Table(title="world dataset bench")
+    for k in r:
+        t.add_column(k)
+    t.add_row(*[str(v) for v in r.values()])
+    Console().print(t)
+
+
+@app.command()
+def record(
+    scenario: Annotated[str, typer.Option(help="Scenario name (see `handover world scenarios`).")],
+    out: Annotated[Path, typer.Option(help="The .mcap to write.")],
+    seed: int = 0,
+    side: Annotated[str, typer.Option(help="The presenting hand: left or right.")] = "right",
+    duration: Annotated[Optional[float], typer.Option(help="Cut or extend the episode to this many seconds.")] = None,
+    start: Annotated[float, typer.Option(min=0, help="Skip the first seconds of the script.")] = 0.0,
+    workers: Annotated[int, typer.Option(min=1)] = 2,
+) -> None:
+    """Record one handover episode as a feed in DESIGN.md's MCAP format, at 30 fps, with truth."""
+    from tqdm import tqdm
+
+    from shared.world.episodes import SCENARIOS, record as run
+
+    if scenario not in SCENARIOS:
+        raise typer.BadParameter(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}", param_hint="--scenario")
+    if side not in ("left", "right"):
+        raise typer.BadParameter("left or right", param_hint="--side")
+    bar = tqdm(unit="frame", desc=scenario)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    s = run(scenario, out, seed, side, duration, workers, progress, start=start)
+    bar.close()
+    console.print(f"{s['frames']} frames ({s['seconds']:.1f} s) -> {out} ({s['bytes'] / 1e6:.1f} MB)")
+    print(json.dumps(s))
+
+
+@app.command()
+def scenarios() -> None:
+    """List the recordable scenarios with their length."""
+    from shared.world.episodes import SCENARIOS
+
+    t = Table(title="scenarios")
+    t.add_column("name"), t.add_column("seconds"), t.add_column("script")
+    for name, make in SCENARIOS.items():
+        segs = make()
+        t.add_row(name, f"{sum(s.duration for s in segs):.1f}", " -> ".join(f"{s.label}{'' if s.end is not None else ' (rest)'}" for s in segs))
+    Console().print(t)
+
+
+@app.command()
+def show(
+    out: Annotated[Path, typer.Option(help="PNG to write.")],
+    data: Annotated[Optional[Path], typer.Option(help="A dataset: draw crop --index.")] = None,
+    index: int = 0,
+    feed: Annotated[Optional[Path], typer.Option(help="A feed: draw frame --frame.")] = None,
+    frame: int = 0,
+    grid: Annotated[bool, typer.Option("--grid", help="One fresh sample per class (the README's picture).")] = False,
+    seed: int = 0,
+) -> None:
+    """Render a dataset sample, a feed frame, or the seven-class grid to PNG."""
+    from shared.world import show as sh
+
+    chosen = sum(x is not None and x is not False for x in (data, feed, grid or None))
+    if chosen != 1:
+        raise typer.BadParameter("give exactly one of --data, --feed or --grid")
+    if data is not None:
+        sh.dataset_sample(data, index, out)
+    elif feed is not None:
+        sh.feed_frame(feed, frame, out)
+    else:
+        sh.class_grid(out, seed)
+    console.print(f"wrote {out}")

@@ -1,0 +1,74 @@
+"""The bundled recording through real processes: camera_replay -> classifier over loopback Zenoh."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from services.classifier.model import DEFAULT_MODEL
+from shared import topics
+from shared.bus import Bus, wait_for
+from shared.feed import open_feed
+from shared.messages import Truth
+from tests.conftest import free_port, loopback_settings
+
+FEED = DEFAULT_MODEL.parents[1] / "data" / "hold-pinch-side.mcap"
+
+
+def _start(name: str, cell: str, listen: int, connect: list[int], **env) -> subprocess.Popen:
+    e = dict(
+        os.environ,
+        HANDOVER_CELL=cell,
+        HANDOVER_HEARTBEAT_S="0.3",
+        HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{listen}"]',
+        HANDOVER_BUS__CONNECT="[" + ",".join(f'"tcp/127.0.0.1:{p}"' for p in connect) + "]",
+        **env,
+    )
+    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=e)
+
+
+def test_replay_and_classifier_on_the_bundled_recording(cell):
+    truth = {}
+    with open_feed(FEED) as reader:
+        for item in reader:
+            if isinstance(item.message, Truth):
+                truth[item.message.stamp_ns] = {h.side: h.label for h in item.message.hands}
+    p_rep, p_cls = free_port(), free_port()
+    classifier = _start("classifier", cell, p_cls, [p_rep])
+    bus = Bus(loopback_settings(connect=[p_rep, p_cls], cell=cell), "test")
+    depth_at, estimates, status = [], {}, {}
+    bus.subscribe(topics.DEPTH, lambda m: depth_at.append((time.monotonic(), m.stamp_ns)))
+    bus.subscribe(topics.GRASP, lambda e: estimates.setdefault(e.source_stamp_ns, {}).__setitem__(e.side, e))
+    bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
+    replay = None
+    try:
+        assert wait_for(lambda: "classifier" in bus.alive(timeout=0.3), 30)
+        replay = _start("camera_replay", cell, p_rep, [p_cls], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__START_DELAY_S="1.5")
+        assert wait_for(lambda: status.get("camera_replay") is not None and status["camera_replay"].state == "finished", 60)
+        assert wait_for(lambda: len(estimates) >= len(truth), 10)
+
+        # the replay: every frame, at the recorded 30 fps (loosely: CI shares two cores)
+        assert sorted(s for _, s in depth_at) == sorted(truth)
+        t = np.array([a for a, _ in depth_at])
+        assert abs((len(t) - 1) / (t[-1] - t[0]) - 30.0) < 4.5
+
+        # the classifier: an estimate for every frame; labels match the truth on >= 90 %
+        right = [estimates[s]["right"] for s in sorted(truth)]
+        assert all(e.status == "ok" for e in right)
+        agree = sum(e.label == truth[e.source_stamp_ns]["right"] for e in right)
+        assert agree >= 0.9 * len(right), f"{agree}/{len(right)}"
+
+        # malformed frames are counted and survived
+        bus.put_raw(topics.DEPTH.key(cell), b"definitely not a depth frame, just garbage")
+        assert wait_for(lambda: status["classifier"].decode_errors.get("DepthFrame", 0) >= 1, 10)
+        assert classifier.poll() is None
+        assert status["classifier"].detail["latency_p50_ms"] is not None
+    finally:
+        bus.close()
+        for p in (replay, classifier):
+            if p is not None:
+                p.send_signal(signal.SIGTERM)
+                assert p.wait(timeout=10) == 0
