@@ -31,7 +31,11 @@ def quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 def quat_matrix(q) -> np.ndarray:
     """Rotation matrix of a quaternion (x, y, z, w); normalises it first."""
-    x, y, z, w = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    q = np.asarray(q, dtype=float)
+    n = float(np.linalg.norm(q))
+    if q.shape != (4,) or not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"quaternion {q.tolist()} is not a rotation")
+    x, y, z, w = q / n
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],

@@ -7,12 +7,11 @@ import pytest
 
 from services.planner.candidates import (THETA_Y, THETA_Z, Candidate, candidate_poses, evaluate, simple_grasp)
 from services.planner.core import Planner
-from services.planner.geometry import matrix_to_pose
+from shared.geometry import matrix_pose
 from services.planner.handover_scenes import handover_request
 from services.planner.ik import IKSolver
 from services.planner.scene import build_scene, sight_line
-from shared.messages import Box, PlanRequest, Sphere
-from shared.panda import Q_HOME, tcp_pose
+from shared.messages import Box, Sphere
 
 
 def test_ten_rotations_with_correct_standoffs():
@@ -79,7 +78,7 @@ def test_occluding_candidates_are_rejected():
     eye = Ts[:3, 3] - 0.35 * Tg[:3, 2]
     cam = np.eye(4)
     cam[:3, 3] = eye
-    obstacles = [o for o in req.obstacles if o.name != "camera"] + [Box(name="camera", pose=matrix_to_pose(cam), size=(0.02, 0.02, 0.02))]
+    obstacles = [o for o in req.obstacles if o.name != "camera"] + [Box(name="camera", pose=matrix_pose(cam), size=(0.02, 0.02, 0.02))]
     out, _, _ = _single(req.model_copy(update={"obstacles": obstacles}), k)
     assert out.outcome == "occludes_camera", out.detail
 

@@ -55,7 +55,6 @@ def test_rrt_connect_path_is_collision_free_at_fine_resolution():
 
 def test_start_in_collision_is_a_reason():
     scene = _wall_scene()
-    q = Q_HOME.copy()
     bad = next(q for q in np.random.default_rng(0).uniform(Q_MIN, Q_MAX, (500, 7)) if scene.collides(q))
     res = rrt.plan(scene, bad, Q_HOME, 0.5)
     assert not res.ok and "start configuration in collision" in res.reason

@@ -30,7 +30,7 @@ from services.planner import moveit
 from services.planner.core import Planner
 from services.planner.handover_scenes import handover_request
 from services.planner.rrt import DEFAULT_RESOLUTION_M, plan
-from services.planner.scene import build_scene, to_primitives
+from services.planner.scene import to_primitives
 from shared.panda import Q_MAX, Q_MIN
 from shared.settings import PlannerSettings
 from shared.taxonomy import HOLDING_CLASSES

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.planner.geometry import matrix_to_pose, rot_y, rot_z, translation
+from services.planner.geometry import rot_y, rot_z, translation
+from shared.geometry import matrix_pose
 from services.planner.ik import IKResult, IKSolver
 from services.planner.scene import PlanScene
 from shared import taxonomy
@@ -118,8 +119,8 @@ class Candidate:
         from shared.messages import CandidateOutcome
 
         return CandidateOutcome(index=self.index, theta_y=self.theta_y, theta_z=self.theta_z, outcome=self.outcome,
-                                detail=self.detail, grasp_pose=matrix_to_pose(self.grasp),
-                                standoff_pose=matrix_to_pose(self.standoff))
+                                detail=self.detail, grasp_pose=matrix_pose(self.grasp),
+                                standoff_pose=matrix_pose(self.standoff))
 
 
 def _acceptor(scene, sight, width: float):

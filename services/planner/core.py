@@ -24,7 +24,6 @@ collision) are an ``ok=False`` result with ``error`` saying why.
 
 from __future__ import annotations
 
-import math
 import time
 import uuid
 
@@ -33,7 +32,7 @@ import numpy as np
 from services.planner import timing
 from services.planner.approach import straight_approach
 from services.planner.candidates import (Candidate, feasible_goals, handpose_grasp, ours_grasp, simple_grasp)
-from services.planner.geometry import pose_to_matrix
+from shared.geometry import pose_matrix
 from services.planner.ik import IKSolver
 from services.planner.rrt import plan as plan_joint
 from services.planner.scene import BLOCK, build_scene, camera_position, obstacle_center
@@ -126,7 +125,7 @@ class Planner:
 
     def base_grasp(self, request: PlanRequest) -> np.ndarray:
         """The 4x4 grasp frame the ten candidates rotate, by method (see candidates)."""
-        T_obj = pose_to_matrix(request.object_pose)
+        T_obj = pose_matrix(request.object_pose)
         blocks = [ob for ob in request.obstacles if ob.name == BLOCK]
         for ob in blocks:
             gap = float(np.linalg.norm(obstacle_center(ob) - T_obj[:3, 3]))
@@ -137,7 +136,7 @@ class Planner:
             return simple_grasp(T_obj[:3, 3])
         if request.hand_pose is None:
             raise ValueError(f"method {request.method!r} needs hand_pose (the wrist frame in panda_link0)")
-        T_wrist = pose_to_matrix(request.hand_pose)
+        T_wrist = pose_matrix(request.hand_pose)
         if request.method == "handpose":
             return handpose_grasp(T_wrist, T_obj[:3, 3])
         if request.label is None:

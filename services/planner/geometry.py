@@ -1,8 +1,8 @@
-"""Small rigid-transform helpers shared by the planner modules (4x4 homogeneous matrices).
+"""Small rigid-transform helpers of the planner (4x4 homogeneous matrices).
 
-Poses travel as :class:`shared.messages.Pose` (position + quaternion x, y, z, w); inside the
-planner everything is a 4x4 matrix in ``panda_link0``. Conversions refuse non-finite input
-with a ValueError that names what was wrong.
+Poses travel as :class:`shared.messages.Pose`; inside the planner everything is a 4x4 matrix in
+``panda_link0``. Quaternion and Pose conversions are shared.geometry's (one convention for the
+whole project); this module adds the elementary rotations and angles the planner uses.
 """
 
 from __future__ import annotations
@@ -10,9 +10,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pinocchio as pin
-
-from shared.messages import Pose
 
 
 def rot_x(angle: float) -> np.ndarray:
@@ -44,38 +41,6 @@ def translation(x: float, y: float, z: float) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = (x, y, z)
     return T
-
-
-def quat_to_matrix(q) -> np.ndarray:
-    """3x3 rotation of a quaternion (x, y, z, w); it is normalised first."""
-    x, y, z, w = (float(c) for c in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"quaternion {tuple(q)} is not a rotation")
-    return pin.Quaternion(w / n, x / n, y / n, z / n).toRotationMatrix()
-
-
-def matrix_to_quat(R: np.ndarray) -> tuple[float, float, float, float]:
-    """Quaternion (x, y, z, w) of a 3x3 rotation, w >= 0."""
-    q = pin.Quaternion(np.asarray(R, dtype=float))
-    q.normalize()
-    xyzw = (q.x, q.y, q.z, q.w)
-    return tuple(-c for c in xyzw) if q.w < 0 else xyzw
-
-
-def pose_to_matrix(pose: Pose) -> np.ndarray:
-    """4x4 matrix of a message Pose."""
-    T = np.eye(4)
-    T[:3, :3] = quat_to_matrix(pose.orientation)
-    T[:3, 3] = pose.position
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"pose {pose} is not finite")
-    return T
-
-
-def matrix_to_pose(T: np.ndarray) -> Pose:
-    """Message Pose of a 4x4 matrix."""
-    return Pose(position=tuple(float(c) for c in T[:3, 3]), orientation=matrix_to_quat(T[:3, :3]))
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:

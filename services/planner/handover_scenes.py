@@ -16,7 +16,8 @@ import math
 
 import numpy as np
 
-from services.planner.geometry import matrix_to_pose, rot_x, rot_z
+from services.planner.geometry import rot_x, rot_z
+from shared.geometry import matrix_pose
 from shared import taxonomy
 from shared.messages import Box, Capsule, PlanRequest, Pose, Sphere
 
@@ -37,7 +38,7 @@ CLASS_ROLL = {"on-open-palm": 0.0, "pinch-bottom": 0.0, "pinch-side": math.pi / 
 def table() -> Box:
     T = np.eye(4)
     T[:3, 3] = (0.55, 0.0, TABLE_TOP - 0.025)
-    return Box(name="table", pose=matrix_to_pose(T), size=(1.5, 1.6, 0.05))
+    return Box(name="table", pose=matrix_pose(T), size=(1.5, 1.6, 0.05))
 
 
 def handover_request(rng: np.random.Generator, label: str = "on-open-palm", method: str = "ours",
@@ -56,7 +57,7 @@ def handover_request(rng: np.random.Generator, label: str = "on-open-palm", meth
     T_block[:3, :3], T_block[:3, 3] = Rw, center
     T_wrist = np.eye(4)
     T_wrist[:3, :3], T_wrist[:3, 3] = Rw, wrist
-    obstacles = [table(), Box(name="block", pose=matrix_to_pose(T_block), size=(BLOCK_SIZE,) * 3)]
+    obstacles = [table(), Box(name="block", pose=matrix_pose(T_block), size=(BLOCK_SIZE,) * 3)]
     # the hand: a palm capsule from the wrist to the knuckles, and a pad of spheres on the
     # covered side of the block (opposite `away`), touching it
     knuckles = wrist + Rw @ np.array([0.09, 0.0, 0.0])
@@ -77,9 +78,9 @@ def handover_request(rng: np.random.Generator, label: str = "on-open-palm", meth
     ]
     T_cam = np.eye(4)
     T_cam[:3, 3] = CAMERA_POSITION
-    obstacles.append(Box(name="camera", pose=matrix_to_pose(T_cam), size=(0.1, 0.1, 0.05)))
+    obstacles.append(Box(name="camera", pose=matrix_pose(T_cam), size=(0.1, 0.1, 0.05)))
     q = Q_HOME if q_start is None else q_start
     return PlanRequest(stamp_ns=0, request_id=request_id, kind="grasp", q_start=tuple(float(v) for v in q),
-                       method=method, label=label, object_pose=matrix_to_pose(T_block),
-                       hand_pose=Pose(**matrix_to_pose(T_wrist).model_dump()), obstacles=obstacles,
+                       method=method, label=label, object_pose=matrix_pose(T_block),
+                       hand_pose=Pose(**matrix_pose(T_wrist).model_dump()), obstacles=obstacles,
                        time_budget_s=budget_s)

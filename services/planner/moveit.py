@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from services.planner.geometry import matrix_to_quat, quat_to_matrix
+from shared.geometry import quat_matrix
+from shared.geometry import quat_xyzw
 from shared.messages import Box, Capsule, Obstacle, Sphere
 from shared.panda import ARM_JOINTS, BASE_LINK
 
@@ -72,7 +73,7 @@ def _pose(d, where: str) -> np.ndarray:
         p, o = d.get("position", {}) or {}, d.get("orientation", {}) or {}
         T = np.eye(4)
         T[:3, 3] = [float(p.get(k, 0.0)) for k in "xyz"]
-        T[:3, :3] = quat_to_matrix([float(o.get(k, 0.0)) for k in "xyz"] + [float(o.get("w", 1.0))])
+        T[:3, :3] = quat_matrix([float(o.get(k, 0.0)) for k in "xyz"] + [float(o.get("w", 1.0))])
     except (AttributeError, TypeError, ValueError) as exc:
         raise ValueError(f"{where}: bad pose {d!r} ({exc})") from None
     if not np.all(np.isfinite(T)):
@@ -167,12 +168,12 @@ def load_request(path: str | Path) -> JointProblem:
 
 def to_obstacles(prims: list[Primitive]) -> list[Obstacle]:
     """Planner obstacles for the primitives (cylinders as their enclosing capsules)."""
-    from services.planner.geometry import matrix_to_pose
+    from shared.geometry import matrix_pose
 
     out: list[Obstacle] = []
     for p in prims:
         if p.type == BOX:
-            out.append(Box(name=p.object_id, pose=matrix_to_pose(p.pose), size=p.dimensions))
+            out.append(Box(name=p.object_id, pose=matrix_pose(p.pose), size=p.dimensions))
         elif p.type == SPHERE:
             out.append(Sphere(name=p.object_id, center=tuple(p.pose[:3, 3]), radius=p.dimensions[0]))
         else:
@@ -187,7 +188,7 @@ def to_obstacles(prims: list[Primitive]) -> list[Obstacle]:
 
 
 def _pose_dict(T: np.ndarray) -> dict:
-    q = matrix_to_quat(T[:3, :3])
+    q = tuple(float(c) for c in quat_xyzw(T[:3, :3]))
     return {"position": {k: float(v) for k, v in zip("xyz", T[:3, 3])},
             "orientation": {k: float(v) for k, v in zip("xyzw", q)}}
 

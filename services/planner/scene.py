@@ -26,7 +26,7 @@ import numpy as np
 
 import coal
 
-from services.planner.geometry import pose_to_matrix
+from shared.geometry import pose_matrix
 from shared.messages import Box, Capsule, Obstacle, Sphere
 from shared.panda import CollisionScene, gripper_collision_objects, obstacle_shapes
 
@@ -93,7 +93,7 @@ def to_primitives(obstacles: list[Obstacle], padding: float = 0.0, skip: tuple[s
             out.capsules.append((_finite(ob.a, where), _finite(ob.b, where), ob.radius + pad))
         elif isinstance(ob, Box):
             try:
-                T = pose_to_matrix(ob.pose)
+                T = pose_matrix(ob.pose)
             except ValueError as exc:
                 raise ValueError(f"{where}: {exc}") from None
             out.boxes.append((T, tuple(s + 2 * pad for s in ob.size)))
