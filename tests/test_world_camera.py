@@ -5,7 +5,7 @@ import pytest
 
 from shared.taxonomy import GRASP_CLASSES
 from shared.handcrop import crop_hand
-from shared.world.camera import NFOV_UNBINNED, WFOV_2X2BINNED, Primitives, depth_mode, render_depth, sensor_noise
+from shared.world.camera import NFOV_UNBINNED, WFOV_2X2BINNED, Primitives, depth_mode, render_depth, sensor_noise, sensor_noise_for_crop
 from shared.world.hand import subject
 from shared.world.scene import TABLE_HEIGHT, random_scene
 
@@ -140,3 +140,46 @@ def test_scene_frames_and_truth():
     R = sc.T_base_camera[:3, :3]
     assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
     assert R[2, 1] < 0  # image rows go down in the world
+
+
+def test_noise_for_a_crop_matches_the_full_noise_inside_its_window():
+    """The dataset's noise pass (only where a crop can read) has the full pass's statistics
+    inside the crop's depth window: valid pixels, Gaussian noise and flying pixels."""
+    intr = NFOV_UNBINNED.intrinsics()
+    fg = Primitives(box_c=np.array([[0.0, 0.0, 0.9]]), box_R=np.eye(3)[None], box_h=np.array([[0.08, 0.08, 0.01]]))
+    scene = Primitives.concat([fg, _plane(1.6)])
+    roi = (220, 188, 420, 388)
+    ideal = render_depth(scene, intr, roi=roi)
+    window = (0.75, 1.05)  # the front box and its flying pixels, not the plane behind
+    lo, hi = 1000 * window[0], 1000 * window[1]
+    stats = {}
+    for name, fn in (("full", lambda rng: sensor_noise(ideal, intr, NFOV_UNBINNED, rng, roi)), ("crop", lambda rng: sensor_noise_for_crop(ideal, intr, NFOV_UNBINNED, rng, roi, window))):
+        kept, flying, dev = 0, 0, []
+        for seed in range(20):
+            mm = fn(np.random.default_rng(seed)).astype(float)
+            inside = (mm >= lo) & (mm <= hi)
+            kept += int(inside.sum())
+            flying += int((inside & (mm > 930)).sum())  # between the box (890 mm) and the plane
+            core = inside & (mm < 900)
+            dev.append(mm[core] - 1000 * ideal[core])
+        stats[name] = (kept, flying, float(np.std(np.concatenate(dev))))
+    (k0, f0, s0), (k1, f1, s1) = stats["full"], stats["crop"]
+    assert abs(k1 - k0) < 0.01 * k0 and f0 > 50 and abs(f1 - f0) < 5 * np.sqrt(f0) and abs(s1 - s0) < 0.05 * s0
+    crop = sensor_noise_for_crop(ideal, intr, NFOV_UNBINNED, np.random.default_rng(0), roi, window)
+    assert crop.dtype == np.uint16 and crop.shape == ideal.shape
+    assert (ideal[:40, :40] > 1.5).all() and not crop[:40, :40].any()  # the plane far behind is not simulated
+
+
+def test_coarse_background_leaves_the_near_field_exact():
+    """With coarse_beyond, pixels nearer than it render exactly as without it; the floor and
+    the wall, metres across, go to the coarse grid when all of them in view is beyond."""
+    sc = random_scene(np.random.default_rng(8), subject(0, 3), "on-open-palm", "right")
+    hc = sc.joints_camera()[0][15]
+    i = sc.intrinsics
+    roi = (int(i.cx + i.fx * hc[0] / hc[2]) - 60, int(i.cy + i.fy * hc[1] / hc[2]) - 60)
+    roi = (max(roi[0], 0), max(roi[1], 0), min(roi[0] + 120, i.width), min(roi[1] + 120, i.height))
+    cb = float(hc[2]) + 0.2
+    exact = render_depth(sc.camera_prims(), i, roi)
+    fast = render_depth(sc.camera_prims(), i, roi, coarse_beyond=cb)
+    near = ((exact > 0) & (exact <= cb)) | ((fast > 0) & (fast <= cb))
+    assert near.any() and np.array_equal(exact[near], fast[near])

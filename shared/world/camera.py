@@ -3,16 +3,24 @@
 Why ray casting in numpy. The scene is a few dozen analytic primitives (capsules for fingers,
 limbs and palm, ellipsoids for torso and head, boxes for the block, the table, the floor and
 the wall), so casting one ray per pixel against each primitive's closed-form intersection is
-exact (no tessellation) and vectorizes: each primitive is tested only against the pixels of its
-projected bounding box, all (pixel, primitive) pairs of a kind are solved in one batch, and the
-nearest hit wins (``np.minimum.at``). Rays are (u - cx)/fx, (v - cy)/fy, 1, so the ray parameter
-is the z depth the Kinect reports (its depth image is z, not range).
+exact (no tessellation) and vectorizes: each primitive is tested only against the pixels its
+image can cover (exact image bounds: tangent planes for spheres and ellipsoids, corners for
+boxes; for capsules, row by row over the hull of the end spheres' boxes), all (pixel, capsule)
+pairs are solved in one batch, boxes and ellipsoids over their pixel box with separable ray
+terms, and the nearest hit wins (``np.minimum.at``). Rays are (u - cx)/fx, (v - cy)/fy, 1, so
+the ray parameter is the z depth the Kinect reports (its depth image is z, not range). The ray
+slopes are tabulated once per set of intrinsics. Why all this: a dataset sample renders ~20k
+pixels against ~60 primitives, so the cost is numpy passes over (pixel, primitive) pairs, and
+every pair not cast and every pass not made is time saved; the depths are the same bits as a
+plain per-pixel cast.
 
 A region of interest renders only a window of the image (a dataset needs only the pixels of
 the hand crop). Primitives that lie entirely *behind* a given depth (``coarse_beyond``) can be
 cast on a 4x4-subsampled grid: every pixel they win is farther than the crop keeps, and only
 their depth next to a foreground silhouette matters (flying pixels), where a 4-pixel step is
-accurate enough. Everything that can reach the crop is cast at full resolution.
+accurate enough. Everything that can reach the crop is cast at full resolution. For boxes,
+"entirely behind" is judged on the part inside the region's view (the floor and the wall are
+metres across and reach near the camera somewhere, but rarely inside a hand crop's view).
 
 Noise (``sensor_noise``), after the Azure Kinect DK hardware specification and the ToF
 literature (e.g. Tolgyessy et al., "Evaluation of the Azure Kinect and its comparison to Kinect
@@ -20,7 +28,9 @@ V1 and Kinect V2", Sensors 2021): Gaussian depth noise of std 0.5 mm + 1 mm per 
 0.5 m; mixed pixels at depth discontinuities, mostly invalidated by the depth engine, some left
 as "flying pixels" between the two surfaces; invalid pixels where the surface is seen at a
 grazing angle (from 75 deg, all by 87 deg); a small random dropout; millimetre quantization;
-anything outside the mode's operating range reads 0.
+anything outside the mode's operating range reads 0. :func:`sensor_noise_for_crop` is the same
+model evaluated only at the pixels that can report a depth inside a crop's depth window (the
+dataset's path; see there for why the crop it gives is the same).
 
 Frames: the camera's optical frame, x right, y down, z forward.
 """
@@ -48,10 +58,16 @@ class DepthMode:
     """Farthest valid depth (m) of the operating range."""
 
     def intrinsics(self) -> "Intrinsics":
-        """Ideal pinhole intrinsics from the nominal field of view, principal point centred."""
-        fx = 0.5 * self.width / np.tan(np.deg2rad(0.5 * self.hfov_deg))
-        fy = 0.5 * self.height / np.tan(np.deg2rad(0.5 * self.vfov_deg))
-        return Intrinsics(float(fx), float(fy), 0.5 * (self.width - 1), 0.5 * (self.height - 1), self.width, self.height)
+        """Ideal pinhole intrinsics from the nominal field of view, principal point centred
+        (computed once per mode; both are immutable)."""
+        return _mode_intrinsics(self)
+
+
+@lru_cache(maxsize=None)
+def _mode_intrinsics(mode: DepthMode) -> "Intrinsics":
+    fx = 0.5 * mode.width / np.tan(np.deg2rad(0.5 * mode.hfov_deg))
+    fy = 0.5 * mode.height / np.tan(np.deg2rad(0.5 * mode.vfov_deg))
+    return Intrinsics(float(fx), float(fy), 0.5 * (mode.width - 1), 0.5 * (mode.height - 1), mode.width, mode.height)
 
 
 NFOV_UNBINNED = DepthMode("NFOV_UNBINNED", 640, 576, 75.0, 65.0, 0.5, 3.86)
@@ -146,59 +162,118 @@ def _sphere_bounds(c: np.ndarray, r: np.ndarray, intr: Intrinsics):
 
 
 def _ellipsoid_bounds(c: np.ndarray, R: np.ndarray, radii: np.ndarray, intr: Intrinsics):
-    """Exact pixel bounds of ellipsoids' images: the planes x = m z (and y = m z) through the
-    camera tangent to the ellipsoid, (n . c)^2 = n^T S n with S = R diag(r^2) R^T. An
-    ellipsoid not wholly in front of the camera (cz^2 <= S_zz) falls back to its bounding
-    sphere's bounds."""
-    if len(c) == 0:
-        return (np.zeros(0),) * 4
+    """Exact pixel bounds of ellipsoids' images, and whether they hold: the planes x = m z
+    (and y = m z) through the camera tangent to the ellipsoid, (n . c)^2 = n^T S n with
+    S = R diag(r^2) R^T; they hold when the ellipsoid is wholly in front of the camera
+    (cz^2 > S_zz)."""
     S = np.einsum("nij,nj,nkj->nik", R, radii * radii, R)
     cz = c[:, 2]
     a = cz * cz - S[:, 2, 2]
     ok = (a > 1e-9) & (cz > 0)
+    den = np.where(ok, a, 1.0)
     out = []
     for i, (f, cc) in enumerate(((intr.fx, intr.cx), (intr.fy, intr.cy))):
         b = c[:, i] * cz - S[:, i, 2]
-        disc = np.sqrt(np.maximum(b * b - np.where(ok, a, 1.0) * (c[:, i] ** 2 - S[:, i, i]), 0.0))
-        den = np.where(ok, a, 1.0)
+        disc = np.sqrt(np.maximum(b * b - den * (c[:, i] ** 2 - S[:, i, i]), 0.0))
         out += [f * (b - disc) / den + cc, f * (b + disc) / den + cc]
-    sph = _sphere_bounds(c, radii.max(axis=1), intr)
-    return tuple(np.where(ok, o, s) for o, s in zip(out, sph))
+    return out, ok
 
 
 _BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+_BOX_EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1])
 
 
-def _box_bounds(c: np.ndarray, R: np.ndarray, half: np.ndarray, intr: Intrinsics):
-    """Pixel bounds of boxes' images: of their eight projected corners (the image of a convex
-    shape in front of the camera is the convex hull of its corners' images), or of the
-    bounding sphere when a corner is not in front of the camera."""
-    if len(c) == 0:
-        return (np.zeros(0),) * 4
-    corners = c[:, None, :] + np.einsum("nij,nkj->nki", R, _BOX_CORNERS[None] * half[:, None, :])  # (n, 8, 3)
+def _box_corners(c: np.ndarray, R: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """(n, 8, 3) corners of boxes, in the order of ``_BOX_CORNERS``."""
+    return c[:, None, :] + np.einsum("nij,nkj->nki", R, _BOX_CORNERS[None] * half[:, None, :])
+
+
+def _box_bounds(corners: np.ndarray, intr: Intrinsics):
+    """Pixel bounds of boxes' images from their eight corners (the image of a convex shape in
+    front of the camera is the convex hull of its corners' images), and whether they hold
+    (every corner in front of the camera)."""
     z = corners[..., 2]
     ok = (z > 1e-6).all(axis=1)
     zs = np.where(ok[:, None], z, 1.0)
     u = intr.fx * corners[..., 0] / zs + intr.cx
     v = intr.fy * corners[..., 1] / zs + intr.cy
-    sph = _sphere_bounds(c, np.linalg.norm(half, axis=1), intr)
-    tight = (u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1))
-    return tuple(np.where(ok, t, s) for t, s in zip(tight, sph))
+    return [u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1)], ok
 
 
-def _bounds(p: Primitives, intr: Intrinsics):
-    """Pixel bounds of every primitive: capsules (the union of their end spheres' images, which
-    is exact: a capsule is the convex hull of its end spheres), ellipsoids (exact) and boxes
-    (their corners). Order: capsules, ellipsoids, boxes."""
-    ua = _sphere_bounds(p.cap_a, p.cap_r, intr)
-    ub = _sphere_bounds(p.cap_b, p.cap_r, intr)
-    ue = _ellipsoid_bounds(p.ell_c, p.ell_R, p.ell_r, intr)
-    ubx = _box_bounds(p.box_c, p.box_R, p.box_h, intr)
-    u0 = np.concatenate([np.minimum(ua[0], ub[0]), ue[0], ubx[0]])
-    u1 = np.concatenate([np.maximum(ua[1], ub[1]), ue[1], ubx[1]])
-    v0 = np.concatenate([np.minimum(ua[2], ub[2]), ue[2], ubx[2]])
-    v1 = np.concatenate([np.maximum(ua[3], ub[3]), ue[3], ubx[3]])
-    return u0, u1, v0, v1
+def _bounds(p: Primitives, intr: Intrinsics, box_corners: np.ndarray | None = None):
+    """Pixel bounds (u0, u1, v0, v1, ends) of every primitive, in the order capsules,
+    ellipsoids, boxes; ``ends`` (n, 8) holds each capsule's two end-sphere boxes (u0, u1, v0,
+    v1 of each; the primitive's box twice for the others). Capsules as the union of their end spheres' images (exact: a capsule is the convex
+    hull of its end spheres), ellipsoids exactly, boxes from their corners; ellipsoids and
+    boxes not wholly in front of the camera by their bounding spheres. All spheres go through
+    one vectorized pass (a scene has ~60 primitives, so per-call overhead is the cost)."""
+    nc, ne, nb = len(p.cap_r), len(p.ell_r), len(p.box_h)
+    c = np.concatenate([p.cap_a, p.cap_b, p.ell_c, p.box_c])
+    r = np.concatenate([p.cap_r, p.cap_r, p.ell_r.max(axis=1) if ne else np.zeros(0), np.sqrt(np.sum(p.box_h * p.box_h, axis=1))])
+    su0, su1, sv0, sv1 = _sphere_bounds(c, r, intr)
+    out = [
+        np.minimum(su0[:nc], su0[nc : 2 * nc]), np.maximum(su1[:nc], su1[nc : 2 * nc]),
+        np.minimum(sv0[:nc], sv0[nc : 2 * nc]), np.maximum(sv1[:nc], sv1[nc : 2 * nc]),
+    ]  # fmt: skip
+    sph = (su0, su1, sv0, sv1)
+    ends = [np.stack([su0[:nc], su1[:nc], sv0[:nc], sv1[:nc], su0[nc : 2 * nc], su1[nc : 2 * nc], sv0[nc : 2 * nc], sv1[nc : 2 * nc]], axis=1)]
+    parts = [out]
+    if ne:
+        eb, ok = _ellipsoid_bounds(p.ell_c, p.ell_R, p.ell_r, intr)
+        parts.append([np.where(ok, e, s[2 * nc : 2 * nc + ne]) for e, s in zip(eb, sph)])
+    if nb:
+        corners = _box_corners(p.box_c, p.box_R, p.box_h) if box_corners is None else box_corners
+        bb, ok = _box_bounds(corners, intr)
+        parts.append([np.where(ok, e, s[2 * nc + ne :]) for e, s in zip(bb, sph)])
+    box = tuple(np.concatenate([q[i] for q in parts]) for i in range(4))
+    rest = np.stack(box, axis=1)[nc:]
+    ends.append(np.concatenate([rest, rest], axis=1))
+    return box + (np.concatenate(ends),)
+
+
+def _boxes_min_depth_in_view(corners: np.ndarray, p: Primitives, rays: np.ndarray) -> np.ndarray:
+    """(n,) the smallest z of each box inside the pyramid spanned by ``rays`` (4, 3), the
+    rays (rx, ry, 1) through the corner pixels of a region of interest, (u0, v0), (u1, v0),
+    (u1, v1), (u0, v1); inf for a box
+    out of that view, and at most 0 for a box around the camera.
+
+    Why: the floor, the wall and the table are metres across, so their smallest z anywhere is
+    near the camera while the part a hand crop sees is often far beyond the hand. z is linear,
+    so its minimum over the (convex) intersection of box and pyramid is at a vertex of it,
+    and those vertices are box corners inside the pyramid, box edges crossing a pyramid face,
+    and points where a corner ray enters the box: all three are enumerated here."""
+    n = len(corners)
+    if n == 0:
+        return np.zeros(0)
+    (rx0, ry0, _), _, (rx1, ry1, _), _ = rays
+    # inward normals of the four faces (x >= rx0 z, y >= ry0 z, x <= rx1 z, y <= ry1 z)
+    normals = np.array([[1.0, 0.0, -rx0], [0.0, 1.0, -ry0], [-1.0, 0.0, rx1], [0.0, -1.0, ry1]])
+    tol = 1e-9
+    best = np.full(n, np.inf)
+    side = corners @ normals.T  # (n, 8, 4) signed distance to each face plane
+    inside = (side >= -tol).all(axis=2)
+    best = np.minimum(best, np.where(inside, corners[..., 2], np.inf).min(axis=1))
+    P, Q = side[:, _BOX_EDGES[:, 0]], side[:, _BOX_EDGES[:, 1]]  # (n, 12, 4)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = P / (P - Q)  # where each edge crosses each face plane
+    cross = (P * Q <= 0) & (P != Q)
+    s = np.where(cross, s, 0.0)
+    sd = (1 - s[..., :, None]) * P[..., None, :] + s[..., :, None] * Q[..., None, :]  # (n, 12, 4 faces, 4 planes)
+    ok = cross & (sd >= -tol).all(axis=3)
+    Pz, Qz = corners[:, _BOX_EDGES[:, 0], 2], corners[:, _BOX_EDGES[:, 1], 2]
+    z = (1 - s) * Pz[..., None] + s * Qz[..., None]
+    best = np.minimum(best, np.where(ok, z, np.inf).reshape(n, -1).min(axis=1))
+    # corner rays entering the box (slab test in each box frame); the camera inside a box: 0
+    o = -np.einsum("nji,nj->ni", p.box_R, p.box_c)  # camera in the box frames, (n, 3)
+    dl = np.einsum("nji,kj->nki", p.box_R, rays)  # (n, 4, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-p.box_h[:, None, :] - o[:, None, :]) / dl
+        t2 = (p.box_h[:, None, :] - o[:, None, :]) / dl
+    tmin = np.nanmax(np.minimum(t1, t2), axis=2)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=2)
+    hit = (tmax >= tmin) & (tmax > 0)
+    best = np.minimum(best, np.where(hit, np.maximum(tmin, 0.0) * rays[None, :, 2], np.inf).min(axis=1))
+    return best
 
 
 # --------------------------------------------------------------------------------------------
@@ -310,18 +385,40 @@ def _ray_table(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     return rx, ry
 
 
-def _cast(p: Primitives, intr: Intrinsics, us: np.ndarray, vs: np.ndarray, rx: np.ndarray | None = None, ry: np.ndarray | None = None) -> np.ndarray:
-    """Nearest hit depth on the pixel grid us x vs (rows vs, columns us); inf where none.
-    ``rx``/``ry`` are the grid's ray slopes when the caller has them."""
+def _hull_row_spans(ends: np.ndarray, v: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grid column ranges [c0, c1) that the convex hull of two boxes A, B (``ends`` rows: A's
+    u0, u1, v0, v1, then B's) covers on image rows ``v``; ``us`` is the grid's evenly spaced
+    column coordinates. A hull point is (1 - l) a + l b with a in A, b in B, l in [0, 1]; on
+    row v the feasible l form an interval and the row's extent in u is linear in l, so it is
+    attained at the interval's ends."""
+    ax0, ax1, ay0, ay1, bx0, bx1, by0, by1 = ends.T
+    dl, cl = by0 - ay0, v - ay0  # need l * dl <= cl (the hull's lower edge below v)
+    du, cu = by1 - ay1, v - ay1  # need l * du >= cu (its upper edge above v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rl, ru = cl / dl, cu / du
+    lo = np.maximum(np.maximum(np.where(dl < 0, rl, 0.0), np.where(du > 0, ru, 0.0)), 0.0)
+    hi = np.minimum(np.minimum(np.where(dl > 0, rl, 1.0), np.where(du < 0, ru, 1.0)), 1.0)
+    ok = (lo <= hi + 1e-12) & ~((dl == 0) & (cl < 0)) & ~((du == 0) & (cu > 0))
+    u_lo = np.minimum(ax0 + lo * (bx0 - ax0), ax0 + hi * (bx0 - ax0)) - 1e-6
+    u_hi = np.maximum(ax1 + lo * (bx1 - ax1), ax1 + hi * (bx1 - ax1)) + 1e-6
+    step = us[1] - us[0] if len(us) > 1 else 1.0
+    c0 = np.ceil((u_lo - us[0]) / step)
+    c1 = np.floor((u_hi - us[0]) / step) + 1
+    n = float(len(us))
+    c0 = np.minimum(np.maximum(c0, 0.0), n).astype(np.int64)
+    c1 = np.where(ok, np.minimum(np.maximum(c1, 0.0), n), 0.0).astype(np.int64)
+    return c0, c1
+
+
+def _cast(p: Primitives, bounds, us: np.ndarray, vs: np.ndarray, rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+    """Nearest hit depth on the pixel grid us x vs (rows vs, columns us), whose ray slopes are
+    rx, ry; inf where none. ``bounds``: the primitives' pixel bounds (:func:`_bounds`)."""
     H, W = len(vs), len(us)
     zbuf = np.full((H, W), np.inf)
     n = len(p)
     if n == 0 or H == 0 or W == 0:
         return zbuf
-    if rx is None:
-        rx = (us - intr.cx) / intr.fx
-        ry = (vs - intr.cy) / intr.fy
-    bu0, bu1, bv0, bv1 = _bounds(p, intr)
+    bu0, bu1, bv0, bv1, ends = bounds
     # grid index ranges [i0, i1) of each primitive's box (us, vs are increasing)
     i0 = np.searchsorted(us, bu0, "left")
     i1 = np.searchsorted(us, bu1, "right")
@@ -330,21 +427,27 @@ def _cast(p: Primitives, intr: Intrinsics, us: np.ndarray, vs: np.ndarray, rx: n
     w = np.maximum(i1 - i0, 0)
     h = np.maximum(j1 - j0, 0)
     sizes = w * h
-    # capsules: every (pixel, capsule) pair of all bounding boxes in one batch
+    # capsules: every (pixel, capsule) pair in one batch, row by row over the convex hull of
+    # the two end spheres' boxes (which holds the capsule's image, the hull of the two
+    # spheres' images), not over the whole box: a slanted finger or forearm fills half of it
     nc = len(p.cap_r)
     sel = np.flatnonzero(sizes[:nc] > 0)
     if len(sel):
-        sz = sizes[sel]
-        prim = np.repeat(sel, sz)
-        local = np.arange(int(sz.sum())) - np.repeat(np.cumsum(sz) - sz, sz)
-        ww = w[prim]
-        row = local // ww
-        gi = i0[prim] + (local - row * ww)
-        gj = j0[prim] + row
-        k = _capsule_consts(p.cap_a[sel], p.cap_b[sel], p.cap_r[sel])
-        t = _hit_capsules(rx[gi], ry[gj], k[:, np.repeat(np.arange(len(sel)), sz)])
-        hit = np.flatnonzero(t < np.inf)
-        np.minimum.at(zbuf.reshape(-1), gj[hit] * W + gi[hit], t[hit])
+        nrow = h[sel]
+        item_cap = np.repeat(np.arange(len(sel)), nrow)
+        item_j = np.repeat(j0[sel] - (np.cumsum(nrow) - nrow), nrow) + np.arange(int(nrow.sum()))
+        ci0, ci1 = _hull_row_spans(ends[sel][item_cap], vs[item_j], us)
+        width = np.maximum(np.minimum(ci1, np.repeat(i1[sel], nrow)) - np.maximum(ci0, np.repeat(i0[sel], nrow)), 0)
+        start = np.maximum(ci0, np.repeat(i0[sel], nrow))
+        npair = int(width.sum())
+        if npair:
+            gi = np.repeat(start - (np.cumsum(width) - width), width) + np.arange(npair)
+            gj = np.repeat(item_j, width)
+            k = _capsule_consts(p.cap_a[sel], p.cap_b[sel], p.cap_r[sel])
+            per_cap = np.bincount(item_cap, weights=width, minlength=len(sel)).astype(np.int64)
+            t = _hit_capsules(rx[gi], ry[gj], np.repeat(k, per_cap, axis=1))  # pairs run capsule by capsule
+            hit = np.flatnonzero(t < np.inf)
+            np.minimum.at(zbuf.reshape(-1), gj[hit] * W + gi[hit], t[hit])
     # ellipsoids and boxes: few and large, one at a time over their pixel box
     ne = len(p.ell_r)
     for kk in np.flatnonzero(sizes[nc:] > 0):
@@ -368,28 +471,42 @@ def _min_depth(p: Primitives) -> np.ndarray:
     return np.concatenate([zc, ze, zb])
 
 
+def _split(p: Primitives, bounds, keep: np.ndarray):
+    """The primitives (and their bounds) where the (capsules, ellipsoids, boxes) mask ``keep``."""
+    nc, ne = len(p.cap_r), len(p.ell_r)
+    return p.select(keep[:nc], keep[nc : nc + ne], keep[nc + ne :]), tuple(b[keep] for b in bounds)
+
+
 def render_depth(prims: Primitives, intr: Intrinsics, roi=None, coarse_beyond: float | None = None) -> np.ndarray:
     """Ideal z-buffer depth (metres, float32, 0 where no surface) of ``prims`` (camera frame)
     over ``roi`` = (u0, v0, u1, v1) or the full image. With ``coarse_beyond``, primitives
-    entirely beyond that depth are cast on a 4x-subsampled grid (see the module docstring)."""
+    whose part in view of the roi lies entirely beyond that depth are cast on a 4x-subsampled
+    grid (see the module docstring)."""
     u0, v0, u1, v1 = _check_roi(roi, intr)
     us = np.arange(u0, u1, dtype=float)
     vs = np.arange(v0, v1, dtype=float)
     rx_all, ry_all = _ray_table(intr)
     rx, ry = rx_all[u0:u1], ry_all[v0:v1]
+    corners = _box_corners(prims.box_c, prims.box_R, prims.box_h)
+    bounds = _bounds(prims, intr, corners)
     if coarse_beyond is None:
-        z = _cast(prims, intr, us, vs, rx, ry)
+        z = _cast(prims, bounds, us, vs, rx, ry)
     else:
-        far = _min_depth(prims) > coarse_beyond
-        nc, ne = len(prims.cap_r), len(prims.ell_r)
-        near_p = prims.select(~far[:nc], ~far[nc : nc + ne], ~far[nc + ne :])
-        far_p = prims.select(far[:nc], far[nc : nc + ne], far[nc + ne :])
-        z = _cast(near_p, intr, us, vs, rx, ry)
-        if len(far_p):
+        zmin = _min_depth(prims)
+        nb = len(prims.box_h)
+        if nb:
+            rays = np.array([[rx[0], ry[0], 1.0], [rx[-1], ry[0], 1.0], [rx[-1], ry[-1], 1.0], [rx[0], ry[-1], 1.0]])
+            if len(us) > 1 and len(vs) > 1:
+                zmin[-nb:] = np.maximum(zmin[-nb:], _boxes_min_depth_in_view(corners, prims, rays))
+        far = zmin > coarse_beyond
+        near_p, near_b = _split(prims, bounds, ~far)
+        z = _cast(near_p, near_b, us, vs, rx, ry)
+        if far.any():
+            far_p, far_b = _split(prims, bounds, far)
             s = 4
             cu = us[::s] + 0.5 * (s - 1)
             cv = vs[::s] + 0.5 * (s - 1)
-            zc = _cast(far_p, intr, cu, cv)
+            zc = _cast(far_p, far_b, cu, cv, (cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy)
             zc = np.repeat(np.repeat(zc, s, axis=0), s, axis=1)[: len(vs), : len(us)]
             np.minimum(z, zc, out=z)
     out = z.astype(np.float32)
@@ -520,3 +637,81 @@ def sensor_noise(z: np.ndarray, intr: Intrinsics, mode: DepthMode, rng: np.rando
     bad |= (mm < mode.min_range * 1000.0) | (mm > mode.max_range * 1000.0)
     mm[bad] = 0
     return mm.astype(np.uint16)
+
+
+CROP_NOISE_MARGIN = 0.05
+"""How far (m) outside a crop's depth window an ideal depth may lie and still be simulated by
+:func:`sensor_noise_for_crop`: the largest depth noise std in range (3.86 m) is 3.9 mm, so a
+pixel farther out than this would need a draw beyond 12 sigma (p < 1e-32) to reach the
+window."""
+
+
+def sensor_noise_for_crop(z: np.ndarray, intr: Intrinsics, mode: DepthMode, rng: np.random.Generator, roi, window: tuple[float, float], noise: NoiseModel = AZURE_KINECT_NOISE) -> np.ndarray:
+    """:func:`sensor_noise` for a depth image that is only read through a depth ``window``
+    (lo, hi) metres, as a hand crop reads it (``shared.handcrop`` keeps depths within the
+    crop radius of the tracked hand): the same sensor model, evaluated only at the pixels that
+    can report a depth inside the window; every other pixel reads 0.
+
+    Why: a crop keeps ~10% of its box (the hand and the block; the torso, the table and the
+    wall behind fall outside the window), and the noise pass, random draws included, is a
+    third of the cost of a dataset sample. A pixel can report a depth in the window only if
+    its ideal depth is within :data:`CROP_NOISE_MARGIN` of it (depth noise), or if it lies
+    on a discontinuity whose two sides bracket the window (a flying pixel lands between
+    them); those "candidates" are found from the ideal depth and its largest neighbour step
+    alone, which need no random draws. At each candidate the model is exactly
+    :func:`sensor_noise`'s (the discontinuity test, the grazing-angle loss from the local
+    slope, dropout, flying pixels, Gaussian depth noise, millimetre rounding, the operating
+    range); its draws are made for the candidates only, in a fixed order, so the result is
+    deterministic given ``rng`` but is not the same image as ``sensor_noise`` would draw."""
+    z = np.asarray(z, dtype=np.float32)
+    u0, v0, u1, v1 = _check_roi(roi, intr)
+    if z.shape != (v1 - v0, u1 - u0):
+        raise ValueError(f"depth shape {z.shape} does not match roi {(u0, v0, u1, v1)}")
+    H, W = z.shape
+    lo, hi = float(window[0]) - CROP_NOISE_MARGIN, float(window[1]) + CROP_NOISE_MARGIN
+    valid = z > 0
+    far = np.where(valid, z, np.float32(100.0))
+    jump = _largest_jump(far)
+    other = far + jump  # the depth across the largest step (>= 50: no return there)
+    cand = valid & (np.minimum(far, other) <= hi) & (np.maximum(far, other) >= lo)
+    c = np.flatnonzero(cand)
+    mm = np.zeros(H * W, np.uint16)
+    if len(c) == 0:
+        return mm.reshape(H, W)
+    zf, ff, jf = z.reshape(-1), far.reshape(-1), jump.reshape(-1)
+    zc, fc, jc = zf[c], ff[c], jf[c]
+    edge = np.abs(jc) > noise.jump_abs + noise.jump_rel * np.minimum(fc, fc + jc)
+    # grazing angle from central differences (one-sided at the image border), as sensor_noise
+    zn = np.where(valid, z, np.float32(np.nan)).reshape(-1)
+    row, col = np.divmod(c, W)
+    gx = zn[c + (col < W - 1)] - zn[c - (col > 0)]
+    gy = zn[c + W * (row < H - 1)] - zn[c - W * (row > 0)]
+    gx *= np.float32(0.5 * intr.fx)
+    gx /= zc
+    gy *= np.float32(0.5 * intr.fy)
+    gy /= zc
+    rx_all, ry_all = _ray_table(intr)
+    rx, ry = rx_all[u0 + col], ry_all[v0 + row]
+    with np.errstate(invalid="ignore"):
+        dot = np.abs(1.0 - gx * rx - gy * ry)
+        cos_inc = dot / np.sqrt((gx * gx + gy * gy + 1.0) * (rx * rx + ry * ry + 1.0))
+    c0, c1 = np.cos(np.deg2rad(noise.grazing_start_deg)), np.cos(np.deg2rad(noise.grazing_full_deg))
+    u2 = rng.random(len(c), dtype=np.float32)
+    out = zc + rng.standard_normal(len(c), dtype=np.float32) * (noise.sigma0 + noise.sigma_slope * np.maximum(zc - 0.5, 0.0))
+    with np.errstate(invalid="ignore"):
+        bad = (u2 < (c0 - cos_inc) / (c0 - c1)) | (u2 > 1.0 - noise.dropout)
+    e = np.flatnonzero(edge)
+    if len(e):
+        ue = rng.random(len(e), dtype=np.float32)
+        je = jc[e]
+        other_valid = fc[e] + je < 50.0
+        fly = (ue >= noise.edge_invalid) & (ue < noise.edge_invalid + noise.edge_flying)
+        bad[e[(ue < noise.edge_invalid) | (fly & ~other_valid)]] = True
+        fly &= other_valid
+        f = e[fly]
+        out[f] = zc[f] + je[fly] * (0.15 + 0.7 * rng.random(len(f), dtype=np.float32))
+    m = np.rint(out * 1000.0)
+    bad |= (m < mode.min_range * 1000.0) | (m > mode.max_range * 1000.0)
+    m[bad] = 0
+    mm[c] = m.astype(np.uint16)
+    return mm.reshape(H, W)

@@ -50,7 +50,7 @@ import numpy as np
 
 from shared.handcrop import CROP_RADIUS, N_POINTS, crop_box, crop_hand
 from shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES
-from shared.world.camera import NFOV_UNBINNED, depth_mode
+from shared.world.camera import NFOV_UNBINNED, depth_mode, render_depth, sensor_noise_for_crop
 from shared.world.hand import SIDES, HandModel, subject
 from shared.world.poses import sample_pose
 from shared.world.scene import sample_scene
@@ -79,8 +79,26 @@ def _hand(seed: int, index: int) -> HandModel:
     return _HANDS[key]
 
 
+_FRAMES: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _frame(height: int, width: int) -> np.ndarray:
+    """A zeroed full depth frame to paste a sample's region into, reused across samples (the
+    caller zeroes its region again after the crop), since ``crop_hand`` takes whole frames."""
+    key = (height, width)
+    if key not in _FRAMES:
+        _FRAMES[key] = np.zeros(key, np.uint16)
+    return _FRAMES[key]
+
+
 def make_sample(rng: np.random.Generator, hand: HandModel, pose, n_points: int = N_POINTS, mode=NFOV_UNBINNED, radius: float = CROP_RADIUS, attempts: int = 20) -> dict:
-    """One labelled crop of ``pose``: a fresh scene, the tracked hand, the run-time crop."""
+    """One labelled crop of ``pose``: a fresh scene, the tracked hand, the run-time crop.
+
+    Only the crop's box (plus the noise model's 2-pixel neighbourhood) is rendered, with the
+    primitives wholly beyond the crop's depth window on a coarse grid, and the sensor noise
+    is simulated only where a pixel can read a depth inside that window
+    (:func:`shared.world.camera.sensor_noise_for_crop`): ``crop_hand`` discards every other
+    pixel, so the crop is what a full noisy frame would give."""
     intr = mode.intrinsics()
     for _ in range(attempts):
         scene = sample_scene(rng, hand.subject, hand, pose, mode)
@@ -94,10 +112,13 @@ def make_sample(rng: np.random.Generator, hand: HandModel, pose, n_points: int =
             continue
         u0, v0, u1, v1 = box
         roi = (max(0, u0 - 2), max(0, v0 - 2), min(intr.width, u1 + 2), min(intr.height, v1 + 2))
-        sub = scene.render(rng, roi, coarse_beyond=float(hc[2]) + radius + 0.05)
-        depth = np.zeros((intr.height, intr.width), np.uint16)
-        depth[roi[1] : roi[3], roi[0] : roi[2]] = sub
+        ideal = render_depth(scene.camera_prims(), intr, roi, coarse_beyond=float(hc[2]) + radius + 0.05)
+        sub = sensor_noise_for_crop(ideal, intr, mode, rng, roi, (float(hc[2]) - radius, float(hc[2]) + radius))
+        depth = _frame(intr.height, intr.width)
+        view = depth[roi[1] : roi[3], roi[0] : roi[2]]
+        view[...] = sub
         crop = crop_hand(depth, intr.fx, intr.fy, intr.cx, intr.cy, hc, radius, n_points, rng)
+        view[...] = 0
         if not crop.ok:
             continue
         true_hand = scene.joints_camera()[0][j]

@@ -89,28 +89,35 @@ _RADIUS_SEG = np.array([1.0, 0.9, 0.82])  # radius taper along a digit
 _RADIUS_DIGIT = np.array([1.18, 1.0, 1.02, 0.96, 0.86])  # relative digit radii
 
 
-def rot_x(a) -> np.ndarray:
-    """Rotation matrices about x for angle(s) ``a`` (radians): shape (..., 3, 3)."""
+def _rot(a, axis: int, neg: tuple[int, int], pos: tuple[int, int]) -> np.ndarray:
+    """Rotation matrices about ``axis`` filled entry by entry (the (..., 3, 3) result of
+    stacking nine arrays, which costs several times more for the small batches of the hand's
+    kinematics): cos on the other two diagonal entries, -sin at ``neg``, sin at ``pos``."""
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([o, z, z, z, c, -s, z, s, c], axis=-1).reshape(a.shape + (3, 3))
+    R = np.zeros(a.shape + (3, 3))
+    R[..., axis, axis] = 1.0
+    i, j = [k for k in range(3) if k != axis]
+    R[..., i, i] = c
+    R[..., j, j] = c
+    R[..., neg[0], neg[1]] = -s
+    R[..., pos[0], pos[1]] = s
+    return R
+
+
+def rot_x(a) -> np.ndarray:
+    """Rotation matrices about x for angle(s) ``a`` (radians): shape (..., 3, 3)."""
+    return _rot(a, 0, (1, 2), (2, 1))
 
 
 def rot_y(a) -> np.ndarray:
     """Rotation matrices about y for angle(s) ``a`` (radians): shape (..., 3, 3)."""
-    a = np.asarray(a, dtype=float)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(a.shape + (3, 3))
+    return _rot(a, 1, (2, 0), (0, 2))
 
 
 def rot_z(a) -> np.ndarray:
     """Rotation matrices about z for angle(s) ``a`` (radians): shape (..., 3, 3)."""
-    a = np.asarray(a, dtype=float)
-    c, s = np.cos(a), np.sin(a)
-    o, z = np.ones_like(a), np.zeros_like(a)
-    return np.stack([c, -s, z, s, c, z, z, z, o], axis=-1).reshape(a.shape + (3, 3))
+    return _rot(a, 2, (0, 1), (1, 0))
 
 
 def check_side(side: str) -> str:
@@ -358,9 +365,13 @@ class HandModel:
         return out
 
     def palm_center(self, side: str = "right") -> np.ndarray:
-        """The palm centre in the wrist frame (the tracker's HAND joint)."""
-        c = 0.55 * self.p0[1:5].mean(axis=0)
-        return mirror(c) if check_side(side) == "left" else c
+        """The palm centre in the wrist frame (the tracker's HAND joint). Fixed per hand, and
+        asked for at every placement a dataset scene tries, so it is computed once."""
+        cached = self.__dict__.get("_palm_center")
+        if cached is None:
+            c = 0.55 * self.p0[1:5].mean(axis=0)
+            cached = self.__dict__["_palm_center"] = {"right": c, "left": mirror(c)}
+        return cached[check_side(side)].copy()
 
 
 def mirror(p: np.ndarray) -> np.ndarray:

@@ -63,9 +63,13 @@ def box_sdf(points: np.ndarray, center: np.ndarray, R: np.ndarray, half: np.ndar
     """Signed distance (m) from points (..., 3) to a box (centre, axes as columns of R, half
     extents); negative inside."""
     q = (points - center) @ R
-    d = np.abs(q) - half
-    outside = np.sqrt(np.sum(np.maximum(d, 0.0) ** 2, axis=-1))
-    return outside + np.minimum(d.max(axis=-1), 0.0)
+    # per axis rather than reductions over a length-3 axis (numpy's slow case); the same sums
+    d0 = np.abs(q[..., 0]) - half[0]
+    d1 = np.abs(q[..., 1]) - half[1]
+    d2 = np.abs(q[..., 2]) - half[2]
+    e0, e1, e2 = np.maximum(d0, 0.0), np.maximum(d1, 0.0), np.maximum(d2, 0.0)
+    outside = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    return outside + np.minimum(np.maximum(np.maximum(d0, d1), d2), 0.0)
 
 
 def capsule_box_distance(a, b, r, center, R, half, samples: int = _SEG_SAMPLES) -> np.ndarray:
@@ -178,29 +182,51 @@ class _Solver:
         b = blk if center is None else Block(blk.size, center, blk.rotation)
         return float(min(self.digit_dist(angles, b).min(), self.static_dist(b).min()))
 
+    def _skin_points(self, angles: np.ndarray):
+        """The sample points of every skin capsule for ``angles`` (digits then palm and wrist,
+        (20, _SEG_SAMPLES, 3)), their radii, and the thenar sphere: what :meth:`all_dist`
+        measures, built once when only the block moves."""
+        a, b = self.hand.digit_capsules(angles)
+        t = np.linspace(0.0, 1.0, _SEG_SAMPLES)
+        pd = a[..., None, :] + (b - a)[..., None, :] * t[:, None]
+        ps = self.sa[..., None, :] + (self.sb - self.sa)[..., None, :] * t[:, None]
+        return pd, ps
+
+    def _gaps(self, pts, centers: np.ndarray, blk: Block) -> np.ndarray:
+        """:meth:`all_dist` minus CONTACT_TOL/2 for the block at each of ``centers`` (k, 3),
+        in one batch: the same arithmetic as ``all_dist``, point for point."""
+        pd, ps = pts
+        c = centers[:, None, None, :]
+        dd = box_sdf(pd[None], c, blk.rotation, blk.half).min(axis=-1) - self.dr  # (k, 15)
+        ds = box_sdf(ps[None], c, blk.rotation, blk.half).min(axis=-1) - self.sr  # (k, 5)
+        th = box_sdf(self.hand.thenar_c[None], centers, blk.rotation, blk.half) - self.hand.thenar_r  # (k,)
+        return np.minimum(np.minimum(dd.min(axis=1), ds.min(axis=1)), th) - 0.5 * CONTACT_TOL
+
     def slide(self, angles, blk: Block, start: np.ndarray, direction: np.ndarray, length: float, steps: int = 16, iters: int = 12):
         """Move the block from ``start`` along ``direction`` for up to ``length``; return the
         centre at first contact (gap CONTACT_TOL/2) or the end point when it stays clear, and
-        whether it touched. Returns None when it already collides at ``start``."""
-        def gap(u: float) -> float:
-            return self.all_dist(angles, blk, start + direction * u) - 0.5 * CONTACT_TOL
+        whether it touched. Returns None when it already collides at ``start``.
 
+        The hand does not move here, so its skin is sampled once, and the coarse steps are
+        measured in one batch (the first step that touches is the same as stepping one by
+        one); the bisection that follows is sequential."""
+        pts = self._skin_points(angles)
         us = np.linspace(0.0, length, steps)
-        prev = 0.0
-        if gap(0.0) <= 0:
+        g = self._gaps(pts, start + direction * us[:, None], blk)
+        if g[0] <= 0:
             return None
-        for u in us[1:]:
-            if gap(u) <= 0:
-                lo, hi = prev, u
-                for _ in range(iters):
-                    mid = 0.5 * (lo + hi)
-                    if gap(mid) > 0:
-                        lo = mid
-                    else:
-                        hi = mid
-                return start + direction * lo, True
-            prev = u
-        return start + direction * length, False
+        touch = np.flatnonzero(g[1:] <= 0)
+        if len(touch) == 0:
+            return start + direction * length, False
+        i = int(touch[0]) + 1
+        lo, hi = us[i - 1], us[i]
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            if self._gaps(pts, (start + direction * mid)[None], blk)[0] > 0:
+                lo = mid
+            else:
+                hi = mid
+        return start + direction * lo, True
 
     def close(self, angles: np.ndarray, blk: Block, digits, s_open, s_target, steps: int = 10, iters: int = 8):
         """Close ``digits`` along their flexion paths from ``s_open`` to ``s_target`` (units of

@@ -45,13 +45,13 @@ def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     z = t - p
     if np.linalg.norm(z) < 1e-6:
         raise ValueError("camera position and target coincide")
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:
+    z /= _norm(z)
+    x = _cross(z, up)
+    if _norm(x) < 1e-6:
         raise ValueError("camera looks along the up vector")
-    x /= np.linalg.norm(x)
+    x /= _norm(x)
     T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, p
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, _cross(z, x), z, p
     return T
 
 
@@ -238,6 +238,10 @@ def rest_wrist(subj: Subject, person: Person, side: str) -> np.ndarray:
 
 
 _UP = np.array([0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE3
+"""np.allclose(R^T R, I, atol=1e-6)'s tolerances, entry by entry (allclose itself costs more
+than the rest of the check)."""
 _REST_ANGLES = np.zeros((5, 4))
 _REST_ANGLES.setflags(write=False)
 
@@ -255,7 +259,7 @@ def compose(
     floor and a wall ``wall_distance`` behind the person. Raises ValueError when a wrist is out
     of reach or the camera pose is not a rigid transform."""
     T_base_camera = np.asarray(T_base_camera, dtype=float)
-    if T_base_camera.shape != (4, 4) or not np.allclose(T_base_camera[:3, :3].T @ T_base_camera[:3, :3], np.eye(3), atol=1e-6):
+    if T_base_camera.shape != (4, 4) or not np.all(np.abs(T_base_camera[:3, :3].T @ T_base_camera[:3, :3] - _EYE3) <= _ORTHO_TOL):
         raise ValueError("T_base_camera must be a 4x4 rigid transform")
     for side in hands:
         check_side(side)
