@@ -17,11 +17,15 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev,train]'
 	@touch $@
 
-# Debian packages the tests use: docker-compose validates compose.yaml (no engine needed).
+# Debian packages the tests use: docker-compose validates compose.yaml (no engine needed);
+# chromium runs the panel's browser test (Playwright drives it; it downloads no browser).
+SYSTEM_TOOLS := docker-compose chromium
 system-deps:
-	@command -v docker-compose >/dev/null || { \
-	  echo "installing Debian's docker-compose (validates compose.yaml in the tests)"; \
-	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq docker-compose >/dev/null; }
+	@missing=""; for t in $(SYSTEM_TOOLS); do command -v $$t >/dev/null || missing="$$missing $$t"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$missing >/dev/null; \
+	fi
 
 test: setup system-deps
 	$(PY) -m pytest

@@ -34,6 +34,8 @@ app.add_typer(bus_app, name="bus")
 app.add_typer(classifier_app, name="classifier")
 app.add_typer(world_app, name="world")
 app.add_typer(planner_app, name="planner")
+panel_app = typer.Typer(help="The operator panel: measure it.", no_args_is_help=True)
+app.add_typer(panel_app, name="panel")
 console = Console()
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]
@@ -164,28 +166,36 @@ def status(
 
 @app.command()
 def demo(
-    scenario: Annotated[str, typer.Option(help="The scenario to replay (`handover world scenarios`); recorded on first use into the cache.")] = "grasp-changes",
-    feed: Annotated[Optional[Path], typer.Option(help="Replay this recording instead.")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the generated recording.")] = 0,
+    scenario: Annotated[
+        Optional[str], typer.Option(help="Replay a generated scenario (`handover world scenarios`), recorded on first use into the cache.")
+    ] = None,
+    feed: Annotated[Optional[Path], typer.Option(help="Replay this recording (default: the bundled data/hold-pinch-side.mcap).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of a generated scenario.")] = 0,
     loop: Annotated[bool, typer.Option("--loop", help="Replay forever (Ctrl-C stops).")] = False,
+    rrd: Annotated[Optional[Path], typer.Option(help="Where the rerun recording goes (default: in the cache).")] = None,
+    no_telemetry: Annotated[bool, typer.Option("--no-telemetry", help="No rerun recording.")] = False,
+    settle: Annotated[Optional[float], typer.Option(help="Seconds to wait after the recording ends for the trial to close.")] = None,
     cell: CellOpt = None,
     base_port: PortOpt = None,
 ) -> None:
     """Run the whole system on a recording: every service on loopback, the feed replayed at 30 fps.
 
-    Prints, once a second, what the camera plays and what the classifier says against the truth;
-    at the end, the per-class agreement. The executive, the robot and the panel join as their
-    issues land; until then their services run and report their status.
+    Prints the panel's URL and the .rrd path, what the classifier and the executive do while the recording plays, and at the end the trial table.
     """
     from services.demo import run_demo
     from shared.world.episodes import SCENARIOS
 
-    if feed is None and scenario not in SCENARIOS:
+    if scenario is not None and scenario not in SCENARIOS:
         raise typer.BadParameter(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}", param_hint="--scenario")
     if feed is not None and not feed.is_file():
         raise typer.BadParameter(f"{feed}: no such file", param_hint="--feed")
+    if feed is not None and scenario is not None:
+        raise typer.BadParameter("give --feed or --scenario, not both")
     _configure_logging()
-    run_demo(_settings(cell, base_port), scenario, feed, seed, loop, console, stop_on_signals())
+    run_demo(
+        _settings(cell, base_port), scenario, feed, seed, loop, console, stop_on_signals(),
+        rrd=rrd, telemetry=not no_telemetry, settle_s=settle,
+    )
 
 
 @bus_app.command("bench")
@@ -228,6 +238,53 @@ def bus_bench(
         )
     console.print(table)
     console.print(f"targets: {result['targets']}")
+
+
+@app.command()
+def run(
+    feed: Annotated[Path, typer.Option(help="An MCAP recording in DESIGN.md's format.")],
+    method: Annotated[str, typer.Option(help="ours (grasp classification), simple (one fixed grasp) or handpose (grasp from the hand pose).")] = "ours",
+    cell: CellOpt = None,
+    base_port: PortOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Run every process on a recorded feed until it ends and print the trial records (the paper's metrics)."""
+    from services.run import RunError, run_feed
+    from shared.feed import FeedError
+
+    if method not in ("ours", "simple", "handpose"):
+        raise typer.BadParameter(f"unknown method {method!r}; expected ours, simple or handpose", param_hint="--method")
+    if not feed.is_file():
+        raise typer.BadParameter(f"{feed}: no such file", param_hint="--feed")
+    _configure_logging()
+    try:
+        records = run_feed(feed, method, _settings(cell, base_port), progress=None if as_json else console.print)
+    except (FeedError, RunError) as exc:
+        console.print(f"[red]{exc}[/]")
+        raise typer.Exit(2) from None
+    if as_json:
+        print(json.dumps({"feed": str(feed), "method": method, "trials": records}))
+        return
+    table = Table(title=f"trials on {feed.name} ({method})")
+    cols = ("trial_id", "outcome", "planning_success_rate", "grasp_success_rate", "action_execution_s", "total_execution_s", "trial_duration_s", "replans", "backoffs", "hand_contacts")
+    for c in cols:
+        table.add_column(c.replace("_", " "))
+    for r in records:
+        table.add_row(*["-" if r.get(c) is None else (f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c])) for c in cols])
+    console.print(table)
+
+
+@panel_app.command("bench")
+def panel_bench(
+    n: Annotated[int, typer.Option(min=1, help="Estops to send.")] = 200,
+    no_robot: Annotated[bool, typer.Option("--no-robot", help="Measure POST -> RobotCommand only, without the robot stand-in.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Estop latency: POST /api/control -> the robot stand-in stopped, over the bus (target p99 <= 50 ms)."""
+    from services.panel import bench as pb
+
+    args = [str(n)] + (["--no-robot"] if no_robot else []) + (["--json"] if as_json else [])
+    raise typer.Exit(pb.main(args))
 
 
 def main() -> None:

@@ -111,7 +111,7 @@ def bench(
     """Crop + inference per frame on one thread, throughput on two cores, onnxruntime vs eager torch.
 
     Targets: p50 <= 10 ms per frame, >= 90 frames/s on two cores, onnxruntime >= 1.5x torch at
-    batch 1 and >= 2.5x at batch 8.
+    batch 1 and >= 2.5x at batch 8, depth frame -> estimate over the bus p99 <= 30 ms.
     """
     from services.classifier import bench as b
     from services.classifier.model import DEFAULT_MODEL
@@ -125,6 +125,8 @@ def bench(
     t.add_row("crop + inference p50, one thread", f"{r['one_thread']['p50_ms']:.2f} ms / frame", "<= 10 ms")
     t.add_row("crop + inference p99, one thread", f"{r['one_thread']['p99_ms']:.2f} ms / frame", "")
     t.add_row("throughput, two cores", f"{r['two_cores']['frames_per_s']:.0f} frames/s", ">= 90")
+    bus = r["bus"]
+    t.add_row("depth published -> estimate received (bus)", f"p50 {bus['p50_ms']:.1f} ms, p99 {bus['p99_ms']:.1f} ms ({bus['answered']}/{bus['frames']})", "p99 <= 30 ms")
     for k, target in (("batch1", 1.5), ("batch8", 2.5)):
         n = r["network"][k]
         torch_ms = "n/a (no torch)" if n["torch_ms"] is None else f"{n['torch_ms']:.2f} ms"

@@ -1,19 +1,34 @@
-"""``handover demo``: the whole system on a recording, watched from the outside.
+"""``handover demo``: the whole system on a recording, watched through the panel and rerun.
 
-Composition only: it starts every service through the launcher with the replay pointed at the
-recording, joins the bus as one more peer, and reports what a person at the panel would see:
-the replay's position, the classifier's label for the presenting hand against the recording's
-truth, and who is alive. It stops when the recording ends (unless looping) or on Ctrl-C.
+Composition only (no service is imported): it starts a rerun gRPC proxy that saves the run's one
+recording, starts every service through the launcher with the replay pointed at the recording,
+telemetry pointed at the proxy and a panel token it knows, then reads the system through the
+panel's own API, as a person at the page would. It prints the panel URL (with the token in the
+fragment, so the page's buttons work) and the .rrd path, a line a second (feed, grasp, operator,
+robot), and at the end the trial table from ``/api/trials`` and the classifier's agreement with
+the recording's truth. It stops when the recording ends and the executive has closed its trial
+(or after ``settle_s``), unless looping; Ctrl-C stops it any time.
+
+Why a proxy, not a file per service: every process streams to the proxy, so the run is one
+.rrd with one recording id. The proxy writes a stream without an index; at the end the demo
+rewrites it with its footer (``rerun.chunk``), so ``RrdReader(path).store()`` opens it, and saves
+the blueprint beside it (``.rbl``). ``telemetry=False`` runs without rerun at all.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import signal
+import socket
+import subprocess
 import threading
 import time
+import uuid
 from collections import Counter, defaultdict
 from pathlib import Path
 
+import httpx
 from rich.console import Console
 from rich.table import Table
 
@@ -24,10 +39,15 @@ from shared.health import HealthMonitor
 from shared.settings import Settings
 from shared.taxonomy import GRASP_CLASSES
 
+BUNDLED = Path(__file__).resolve().parents[1] / "data" / "hold-pinch-side.mcap"
+"""The recording shipped with the clone (1 s, right hand, pinch-side)."""
 
-def _feed_path(scenario: str, feed: Path | None, seed: int, console: Console) -> Path:
+
+def _feed_path(scenario: str | None, feed: Path | None, seed: int, console: Console) -> Path:
     if feed is not None:
         return feed
+    if scenario is None:
+        return BUNDLED
     from tqdm import tqdm
 
     from shared.world.episodes import cache_dir, cached_feed
@@ -47,43 +67,218 @@ def _feed_path(scenario: str, feed: Path | None, seed: int, console: Console) ->
     return path
 
 
-def run_demo(settings: Settings, scenario: str, feed: Path | None, seed: int, loop: bool, console: Console, stop: threading.Event) -> dict:
+def _port_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RerunProxy:
+    """``rerun --serve-grpc --save``: receives every service's stream, writes one file."""
+
+    def __init__(self, raw: Path, port: int):
+        import rerun_cli
+
+        self.raw, self.port = raw, port
+        self.url = f"rerun+http://127.0.0.1:{port}/proxy"
+        binary = Path(rerun_cli.__file__).parent / "rerun"
+        raw.parent.mkdir(parents=True, exist_ok=True)
+        self.proc = subprocess.Popen(
+            [str(binary), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), "--save", str(raw)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        )
+
+    def ready(self, timeout: float = 15.0) -> bool:
+        def listening() -> bool:
+            with socket.socket() as s:
+                return s.connect_ex(("127.0.0.1", self.port)) == 0
+
+        return wait_for(lambda: self.proc.poll() is None and listening(), timeout, 0.1)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=3)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def finalize_rrd(raw: Path, out: Path, application_id: str, recording_id: str) -> Path:
+    """Rewrite the proxy's stream as one indexed .rrd (footer and manifest) of the recording,
+    and save the blueprint beside it."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    from shared.telemetry import blueprint
+
+    with warnings.catch_warnings():  # "no footer": exactly what this function is here to fix
+        warnings.simplefilter("ignore")
+        reader = RrdReader(raw)
+    rec = next((r for r in reader.recordings() if r.recording_id == recording_id), None)
+    if rec is None:
+        raise RuntimeError(f"{raw} holds no recording {recording_id}")
+    reader.stream(store=rec).collect().write_rrd(out, application_id=application_id, recording_id=recording_id)
+    blueprint().save(application_id, str(out.with_suffix(".rbl")))
+    raw.unlink(missing_ok=True)
+    return out
+
+
+def run_demo(
+    settings: Settings, scenario: str | None, feed: Path | None, seed: int, loop: bool, console: Console, stop: threading.Event,
+    *, rrd: Path | None = None, telemetry: bool = True, settle_s: float | None = None, start_timeout_s: float = 90.0,
+) -> dict:
+    """Run the system on a recording until it ends (or ``stop``); the run's summary.
+
+    ``scenario=None`` and ``feed=None``: the bundled recording. ``rrd``: where the recording goes
+    (default: ``<cache>/runs/<recording id>.rrd``). ``settle_s``: how long after the recording
+    ends to wait for the executive to close its trial (default: its ``hand_gone_s`` + 3 s)."""
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # not a line per status poll
     path = _feed_path(scenario, feed, seed, console).resolve()
-    os.environ["HANDOVER_REPLAY__FILE"] = str(path)
-    os.environ["HANDOVER_REPLAY__LOOP"] = "true" if loop else "false"
-    os.environ.setdefault("HANDOVER_REPLAY__START_DELAY_S", "2.0")  # let every subscriber join first
-    launcher = Launcher(settings)
+    rid = f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+    token = settings.panel.token or uuid.uuid4().hex
+    port = settings.panel.port if _port_free(settings.panel.port, settings.panel.host) else _free_port()
+    host = settings.panel.host if settings.panel.host not in ("0.0.0.0", "::") else "127.0.0.1"
+    panel_url = f"http://{host}:{port}/"
+    env = {
+        "HANDOVER_REPLAY__FILE": str(path),
+        "HANDOVER_REPLAY__LOOP": "true" if loop else "false",
+        "HANDOVER_REPLAY__START_DELAY_S": os.environ.get("HANDOVER_REPLAY__START_DELAY_S", "2.0"),
+        "HANDOVER_PANEL__TOKEN": token,
+        "HANDOVER_PANEL__PORT": str(port),
+        "HANDOVER_TELEMETRY__SINK": "off",
+    }
+    proxy = None
+    if telemetry:
+        from shared.world.episodes import cache_dir
+
+        rrd = (rrd or cache_dir() / "runs" / f"{rid}.rrd").resolve()
+        proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), _free_port())
+        if not proxy.ready():
+            raise RuntimeError("the rerun gRPC proxy did not start")
+        env.update(HANDOVER_TELEMETRY__SINK="grpc", HANDOVER_TELEMETRY__URL=proxy.url, HANDOVER_TELEMETRY__RECORDING_ID=rid,
+                   HANDOVER_TELEMETRY__APPLICATION_ID=settings.telemetry.application_id,
+                   HANDOVER_TELEMETRY__VIEWER_URL=proxy.url)
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)  # the launcher hands its environment to every child
+    try:
+        launcher = Launcher(settings)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
     runner.start()
     console.print(f"[bold]handover demo[/]: replaying {path}")
     watch = settings.model_copy(update={"bus": settings.bus.model_copy(update={"connect": list(launcher.endpoints.values())})})
     truth: dict[int, dict[str, str]] = {}
     seen: dict[int, dict[str, str]] = defaultdict(dict)
-    with Bus(watch, "demo-cli") as bus:
-        health = HealthMonitor(bus)
-        bus.subscribe(topics.TRUTH, lambda t: truth.__setitem__(t.stamp_ns, {h.side: h.label for h in t.hands}))
-        bus.subscribe(topics.GRASP, lambda e: seen[e.source_stamp_ns].__setitem__(e.side, e.label or e.status))
-        wait_for(lambda: len(health.alive()) == len(topics.SERVICES) or stop.is_set(), 30)
-        console.print(f"alive: {', '.join(sorted(health.alive()))}")
-        while not stop.wait(1.0):
-            rows = {h.service: h for h in health.snapshot()}
-            rep = rows["camera_replay"].status
-            cls = rows["classifier"].status
-            last = max(truth, default=None)
-            said = seen.get(last, {}) if last else {}
-            line = f"replay {rep.state if rep else '?'} {rep.detail.get('position_s', 0) if rep else 0:5.1f}/{rep.detail.get('duration_s', 0) if rep else 0:.1f} s"
-            if last:
-                for side, label in truth[last].items():
-                    line += f" | {side} hand: truth {label}, classifier {said.get(side, '-')}"
-            if cls:
-                line += f" | classifier {cls.state}, p50 {cls.detail.get('latency_p50_ms')} ms"
-            console.print(line)
-            if rep and rep.state == "finished" and not loop:
-                time.sleep(1.0)  # the last estimates
-                break
-    stop.set()
-    runner.join(timeout=15)
-    summary = _agreement(truth, seen)
+    summary: dict = {"feed": str(path), "panel_url": panel_url, "rrd": str(rrd) if telemetry else None, "recording_id": rid if telemetry else None}
+    trials: dict = {"trials": [], "table": []}
+    http = httpx.Client(base_url=panel_url, timeout=5.0)
+    try:
+        with Bus(watch, "demo-cli") as bus:
+            health = HealthMonitor(bus)
+            bus.subscribe(topics.TRUTH, lambda t: truth.__setitem__(t.stamp_ns, {h.side: h.label for h in t.hands}))
+            bus.subscribe(topics.GRASP, lambda e: seen[e.source_stamp_ns].__setitem__(e.side, e.label or e.status))
+            wait_for(lambda: len(health.alive()) == len(topics.SERVICES) or stop.is_set(), start_timeout_s)
+            console.print(f"alive: {', '.join(sorted(health.alive()))}")
+            if not wait_for(lambda: _ok(http, "/healthz") or stop.is_set(), 30, 0.2):
+                console.print("[red]the panel does not answer[/]")
+            console.print(f"panel: [bold]{panel_url}#token={token}[/]  (bearer token {token})")
+            if telemetry:
+                console.print(f"rerun: recording {rid} -> {rrd}  (live: rerun --connect {proxy.url})")
+            finished_at = None
+            trials_at_end = None
+            settle = settle_s if settle_s is not None else settings.tasker.hand_gone_s + 3.0 if hasattr(settings, "tasker") else 5.0
+            while not stop.wait(1.0):
+                status = _get(http, "/api/status")
+                if status is None:
+                    continue
+                console.print(_line(status))
+                if status["feed"]["state"] == "finished" and not loop:
+                    if finished_at is None:
+                        finished_at, trials_at_end = time.monotonic(), status["trials_finished"]
+                        console.print("the recording ended; waiting for the executive to close its trial")
+                    tasker_alive = any(s["service"] == "tasker" and s["alive"] for s in status["services"])
+                    closed = status["trials_finished"] > trials_at_end or (status["trial"] is None and not tasker_alive)
+                    if closed or time.monotonic() - finished_at >= settle:
+                        break
+            trials = _get(http, "/api/trials") or trials
+    finally:
+        http.close()
+        stop.set()
+        runner.join(timeout=20)
+        if proxy is not None:
+            time.sleep(0.5)  # the last batches
+            proxy.stop()
+    summary["trials"] = trials
+    summary["agreement"] = _agreement(truth, seen)
+    _print_trials(console, trials)
+    _print_agreement(console, summary["agreement"], path)
+    if telemetry:
+        finalize_rrd(proxy.raw, rrd, settings.telemetry.application_id, rid)
+        console.print(f"rerun recording: [bold]{rrd}[/]  (open: rerun {rrd} {rrd.with_suffix('.rbl')})")
+    return summary
+
+
+def _ok(http: httpx.Client, path: str) -> bool:
+    try:
+        return http.get(path).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+def _get(http: httpx.Client, path: str) -> dict | None:
+    try:
+        r = http.get(path)
+        return r.json() if r.status_code == 200 else None
+    except (httpx.HTTPError, ValueError):
+        return None
+
+
+def _line(s: dict) -> str:
+    d = s["feed"]["detail"]
+    line = f"feed {s['feed']['state'] or '?'} {d.get('position_s') or 0:5.1f}/{d.get('duration_s') or 0:.1f} s"
+    e = s["grasp"]["by_side"].get("right") or s["grasp"]["latest"]
+    if e:
+        line += f" | {e['side']} hand: {e['label'] or e['status']}" + (f" {max(e['probabilities']):.2f}" if e["probabilities"] else "")
+    t = s["tasker"]
+    line += f" | operator {t['operator']}" + (" (paused)" if t["paused"] else "") if t else " | no tasker"
+    line += f" | robot {s['robot']['mode']}" if s["robot"] else " | no robot"
+    line += f" | trials {s['trials_finished']}"
+    return line
+
+
+def _print_trials(console: Console, trials: dict) -> None:
+    pct = lambda x: "-" if x is None else f"{100 * x:.1f}%"  # noqa: E731
+    sec = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+    table = Table(title="trials (Table I columns, this run)")
+    for col in ("method", "trials", "success", "planning success", "grasp success", "action exec (s)", "total exec (s)", "trial (s)", "contacts"):
+        table.add_column(col)
+    for r in trials["table"]:
+        table.add_row(r["method"], str(r["trials"]), str(r["successes"]), pct(r["planning_success_rate"]), pct(r["grasp_success_rate"]),
+                      sec(r["action_execution_s"]), sec(r["total_execution_s"]), sec(r["trial_duration_s"]), str(r["hand_contacts"]))
+    console.print(table)
+    for t in trials["trials"]:
+        console.print(f"  {t['trial_id']} ({t['method']}): {t['outcome']}, total {sec(t['total_execution_s'])} s, "
+                      f"trial {sec(t['trial_duration_s'])} s, replans {t['replans']}")
+
+
+def _print_agreement(console: Console, summary: dict, path: Path) -> None:
     table = Table(title=f"classifier vs truth, {path.name}")
     for col in ("class", "frames", "classified", "agree"):
         table.add_column(col)
@@ -92,7 +287,6 @@ def run_demo(settings: Settings, scenario: str, feed: Path | None, seed: int, lo
         if n:
             table.add_row(c, str(n), str(k), f"{a / k:.2f}" if k else "-")
     console.print(table)
-    return summary
 
 
 def _agreement(truth: dict[int, dict[str, str]], seen: dict[int, dict[str, str]]) -> dict:

@@ -300,6 +300,12 @@ class RobotState(Message):
     trajectory_id: str = ""
     trajectory_progress: float = Field(default=0.0, ge=0, le=1)
     last_command_id: str = ""
+    rejected_command_id: str = Field(default="", description="the last command the robot refused (empty: none)")
+    rejected_reason: str = Field(default="", description="why it was refused (limits, start mismatch, estop...)")
+    object_position: Vec3 | None = Field(
+        default=None, description="simulation only: the taken block's centre, panda_link0 (null: none taken or a real arm)"
+    )
+    object_attached: bool = Field(default=False, description="simulation only: the block moves with the gripper")
 
 
 RobotCommandKind = Literal["trajectory", "gripper", "stop"]
@@ -314,6 +320,7 @@ class RobotCommand(Message):
     gripper_width: float | None = Field(default=None, ge=0, le=0.08)
     gripper_speed: float = Field(default=0.1, gt=0, le=0.2, description="m/s")
     estop: bool = False
+    reset: bool = Field(default=False, description="with kind stop: clear a latched estop")
 
     @model_validator(mode="after")
     def _payload(self):
@@ -336,6 +343,9 @@ class TaskerState(Message):
     paused: bool = False
     trial_id: str = ""
     goal: CandidateOutcome | None = None
+    estopped: bool = False
+    running: bool = Field(default=True, description="false after stop, until start")
+    note: str = Field(default="", description="what the operator is doing or waiting for")
 
 
 ControlAction = Literal["start", "pause", "resume", "stop", "estop", "reset", "set_method"]
@@ -376,6 +386,9 @@ class TrialRecord(Message):
     hand_contacts: int = Field(default=0, ge=0)
     replans: int = Field(default=0, ge=0)
     backoffs: int = Field(default=0, ge=0)
+    contacts_measured: bool = Field(default=False, description="hand_contacts came from truth (false: no truth, not counted)")
+    object_position: Vec3 | None = Field(default=None, description="where the block ended, panda_link0 (simulation only)")
+    ticks: int = Field(default=0, ge=0, description="executive ticks the trial lasted")
 
 
 class ServiceStatus(Message):

@@ -14,7 +14,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from shared.messages import CELL_PATTERN
+from shared.messages import CELL_PATTERN, Method
 
 
 class BusSettings(BaseModel):
@@ -30,9 +30,36 @@ class BusSettings(BaseModel):
 
 
 class PanelSettings(BaseModel):
+    """panel: where it listens, who may steer, and which services it waits for."""
+
     host: str = Field(default="127.0.0.1", description="bind address; 0.0.0.0 only inside a container")
     port: int = Field(default=8080, ge=1, le=65535)
     token: str | None = Field(default=None, description="bearer token for mutating endpoints; generated when unset")
+    required: list[str] = Field(
+        default_factory=lambda: ["camera_replay", "classifier", "planner", "tasker", "robot_sim"],
+        description="services whose liveliness /readyz requires",
+    )
+    timeline_length: int = Field(default=200, ge=1, le=10000, description="operator changes kept for the timeline")
+    trials_kept: int = Field(default=1000, ge=1, le=100000, description="finished trial records kept")
+    events_period_s: float = Field(default=0.2, gt=0, le=5, description="shortest interval between two live updates")
+
+
+class TelemetrySettings(BaseModel):
+    """rerun telemetry (shared.telemetry). Off by default: then no process imports rerun.
+
+    Every process of a run logs into one recording: the same ``application_id`` and
+    ``recording_id`` make the viewer merge their streams. ``grpc`` sends to a viewer or to a
+    ``rerun --serve-grpc`` proxy at ``url`` (what ``handover demo`` starts, saving one .rrd);
+    ``file`` writes ``path`` (a ``{service}`` in it is replaced, so several processes can each
+    write their own file of the same recording); ``spawn`` starts a local viewer."""
+
+    sink: Literal["off", "grpc", "file", "spawn"] = "off"
+    url: str = Field(default="rerun+http://127.0.0.1:9876/proxy", description="grpc sink: the viewer's or proxy's address")
+    path: Path | None = Field(default=None, description="file sink: the .rrd to write; '{service}' is replaced by the service name")
+    application_id: str = Field(default="handover", min_length=1)
+    recording_id: str | None = Field(default=None, description="shared by every process of one run; default handover-<cell>")
+    viewer_url: str | None = Field(default=None, description="a web viewer for this recording, linked from the panel")
+    crop_rate_hz: float = Field(default=10.0, gt=0, le=120, description="most hand crops logged per second and hand")
 
 
 class ReplaySettings(BaseModel):
@@ -79,7 +106,11 @@ class PlannerSettings(BaseModel):
         default=0.01, gt=0, le=0.05, description="most any robot point may move between two collision checks"
     )
     sight_margin_m: float = Field(
-        default=0.06, ge=0, le=0.3, description="the camera-to-block sight line stops this short of the block centre"
+        default=0.10,
+        ge=0,
+        le=0.3,
+        description="the camera-to-block sight line stops this short of the block centre: within ~10 cm the gripper's own "
+        "fingers and hand surround the block at the grasp, and a camera above the table sees the block over them",
     )
     sight_radius_m: float = Field(default=0.01, gt=0, le=0.1, description="radius of the camera-to-block sight line")
     approach_step_m: float = Field(default=0.01, gt=0, le=0.05, description="Cartesian IK step of the approach")
@@ -90,6 +121,69 @@ class PlannerSettings(BaseModel):
     sample_dt_s: float = Field(default=0.01, gt=0, le=0.1, description="trajectory sample period")
     queue_depth: int = Field(default=4, ge=1, le=64, description="requests waiting for the planning thread")
     seed: int = Field(default=0, description="random seed of IK restarts and of the sampling planner")
+
+
+class TaskerSettings(BaseModel):
+    """tasker: the executive's rate and every threshold of its predicates (services/tasker
+    says why each default is what it is)."""
+
+    tick_hz: float = Field(default=10.0, gt=0, le=100, description="executive rate (the paper's 10 Hz)")
+    method: Method = Field(default="ours", description="grasp method at start (a set_method control changes it)")
+    scenario: str = Field(default="", description="label written into every TrialRecord (e.g. the feed's name)")
+    autostart: bool = Field(default=True, description="run from launch; false: wait for a start control")
+    stable_ticks: int = Field(default=5, ge=1, le=100, description="ticks a hand must be observed to be stable")
+    stable_motion_m: float = Field(default=0.02, gt=0, le=0.5, description="lambda: largest hand motion per tick that is still stable")
+    perception_timeout_s: float = Field(default=0.3, gt=0, le=10, description="an estimate older than this counts as no hand")
+    robot_timeout_s: float = Field(default=0.3, gt=0, le=10, description="a robot state older than this: the robot is not there")
+    table_min: tuple[float, float, float] = Field(default=(0.25, -0.5, 0.10), description="hand_over_table volume, panda_link0 min corner")
+    table_max: tuple[float, float, float] = Field(default=(0.80, 0.5, 0.70), description="hand_over_table volume, max corner")
+    too_close_m: float = Field(default=0.20, gt=0, le=1, description="end effector to either hand below this: too close")
+    approach_cone_deg: float = Field(default=20.0, gt=0, le=60, description="half angle of the approach region, apex at the grasp")
+    approach_reach_m: float = Field(default=0.30, gt=0, le=1, description="the region runs this far back from the grasp (past the standoff)")
+    approach_slack_m: float = Field(default=0.02, ge=0, le=0.2, description="radial and axial slack of the approach region")
+    approach_angle_deg: float = Field(default=45.0, gt=0, le=90, description="largest TCP axis deviation inside the approach region")
+    goal_tolerance_m: float = Field(default=0.04, gt=0, le=0.5, description="the object may move this far from where it was planned for")
+    block_size_m: float = Field(default=0.04, gt=0, le=0.2, description="the block the tasker assumes (its pose is never measured)")
+    hand_radius_m: float = Field(default=0.018, gt=0, le=0.2, description="capsule radius of a hand, wrist to hand tip")
+    thumb_radius_m: float = Field(default=0.012, gt=0, le=0.2)
+    forearm_radius_m: float = Field(default=0.035, gt=0, le=0.3)
+    forearm_short_m: float = Field(
+        default=0.04, ge=0, le=0.2, description="the forearm capsule stops this short of the wrist (the hand capsule covers it)"
+    )
+    upper_arm_radius_m: float = Field(default=0.05, gt=0, le=0.3)
+    torso_radius_m: float = Field(default=0.15, gt=0, le=0.5)
+    head_radius_m: float = Field(default=0.12, gt=0, le=0.5)
+    plan_budget_s: float = Field(default=1.0, gt=0, le=30, description="time budget of a grasp plan request")
+    drop_budget_s: float = Field(default=1.0, gt=0, le=30, description="time budget of a drop or home plan request")
+    plan_reply_slack_s: float = Field(default=4.0, gt=0, le=60, description="a request unanswered after budget + this is lost")
+    plan_retry_s: float = Field(default=0.5, ge=0, le=30, description="wait after a failed plan before asking again")
+    find_plan_tries: int = Field(default=2, ge=1, le=20, description="plan attempts for one set of feasible goals")
+    joint_tolerance_rad: float = Field(default=0.02, gt=0, le=0.5, description="at a joint goal (drop, home) within this, per joint")
+    start_tolerance_rad: float = Field(default=0.01, gt=0, le=0.5, description="a plan starts where the robot is, within this")
+    still_rad_s: float = Field(default=0.02, gt=0, le=1, description="joint speeds below this: the robot is still")
+    fully_closed_m: float = Field(default=0.004, ge=0, le=0.08, description="a gripper narrower than this closed on nothing")
+    open_m: float = Field(default=0.075, gt=0, le=0.08, description="a gripper wider than this is open")
+    gripper_speed_m_s: float = Field(default=0.1, gt=0, le=0.2)
+    home_after_s: float = Field(default=3.0, gt=0, le=600, description="waiting this long away from home (perception fresh): go home")
+    trial_timeout_s: float = Field(default=60.0, gt=0, le=3600, description="a trial not done after this ends as timeout")
+    hand_gone_s: float = Field(default=4.0, gt=0, le=600, description="no holding hand for this long: the person left, the trial ends")
+    contact_radius_m: float = Field(
+        default=0.015, gt=0, le=0.2, description="contacts: a sphere inscribed in the palm (half its ~3 cm thickness) at the true palm centre"
+    )
+    trace_length: int = Field(default=20000, ge=10, le=1_000_000, description="ticks of operator trace kept in memory")
+
+
+class RobotSimSettings(BaseModel):
+    """robot_sim: the stand-in for the Franka driver (see services/robot_sim)."""
+
+    rate_hz: float = Field(default=100.0, ge=100, le=1000, description="control and RobotState rate")
+    start_tolerance_rad: float = Field(default=0.01, gt=0, le=0.5, description="a trajectory must start this close to the robot")
+    limit_slack: float = Field(default=0.02, ge=0, le=0.5, description="fraction over V_MAX / A_MAX still accepted (sampling)")
+    stop_decel_fraction: float = Field(default=1.0, gt=0, le=1, description="stops decelerate at this fraction of A_MAX")
+    block_size_m: float = Field(default=0.04, gt=0, le=0.2, description="the block's edge (truth gives its pose, not its size)")
+    hold_margin_m: float = Field(default=0.01, ge=0, le=0.05, description="pad overlap slack of the holding decision")
+    truth_timeout_s: float = Field(default=0.5, gt=0, le=10, description="older truth is not used to decide a grasp")
+    gripper_width_m: float = Field(default=0.08, ge=0, le=0.08, description="opening at start")
 
 
 class Settings(BaseSettings):
@@ -105,10 +199,13 @@ class Settings(BaseSettings):
     cache_dir: Path | None = Field(default=None, description="generated feeds; default $XDG_CACHE_HOME/handover")
     bus: BusSettings = Field(default_factory=BusSettings)
     panel: PanelSettings = Field(default_factory=PanelSettings)
+    telemetry: TelemetrySettings = Field(default_factory=TelemetrySettings)
     replay: ReplaySettings = Field(default_factory=ReplaySettings)
     launcher: LauncherSettings = Field(default_factory=LauncherSettings)
     classifier: ClassifierSettings = Field(default_factory=ClassifierSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
+    tasker: TaskerSettings = Field(default_factory=TaskerSettings)
+    robot_sim: RobotSimSettings = Field(default_factory=RobotSimSettings)
 
 
 def load_settings(argv: list[str] | None = None, prog: str = "handover") -> Settings:

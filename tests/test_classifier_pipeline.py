@@ -76,7 +76,8 @@ def test_score_counts_confusion_and_detection():
     truth = np.array([0, 0, 5, 6, 1])
     pred = np.array([0, 1, 6, 0, 1])
     r = score(pred, truth)
-    assert r["accuracy"] == pytest.approx(3 / 5)
+    assert r["accuracy"] == pytest.approx(2 / 5)
+    assert r["detection_rate"]["waiting"] == 1.0  # predicted others: still an empty hand
     assert r["confusion"][0][1] == 1 and r["confusion"][5][6] == 1
     assert r["detection_rate"]["on-open-palm"] == 1.0  # both predicted as holding something
     assert r["detection_rate"]["others"] == 0.0  # predicted on-open-palm: a block that is not there

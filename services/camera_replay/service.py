@@ -30,6 +30,7 @@ from services.camera_replay.replay import Replay
 from shared.feed import FeedError, open_feed
 from shared.messages import DepthFrame
 from shared.runtime import ServiceContext, service_main
+from shared.telemetry import Telemetry, open_telemetry
 
 NAME = "camera_replay"
 WAIT_SLICE_S = 0.05
@@ -66,6 +67,8 @@ class Player:
         self.late = 0
         self.published = 0
         self._sent: deque[float] = deque()
+        self.telemetry = Telemetry(NAME)
+        """Disabled until setup opens the configured one."""
 
     # -- status ---------------------------------------------------------------------------------
 
@@ -97,6 +100,7 @@ class Player:
         self.ctx.state = f"refused: {reason}"
         self.ctx.bus.counters.last_error = f"feed: {reason}"
         log.error("refused %s", reason)
+        self.telemetry.event(f"refused: {reason}", "ERROR")
 
     # -- the loop ---------------------------------------------------------------------------------
 
@@ -133,6 +137,7 @@ class Player:
         with reader:
             s = reader.summary
             log.info("playing %s", s.format())
+            self.telemetry.event(f"playing {self.path.name}: {s.frames} frames, {s.duration_s:.1f} s")
             self.frames = s.frames
             self.frame = -1
             self.position_s = 0.0
@@ -185,11 +190,13 @@ class Player:
                 self.frame = em.frame_index
                 self.passes = em.loop
                 self.position_s = replay.position_s(em)
+                self.telemetry.latency("replay_lag_ms", (now - target) * 1e3, em.message.stamp_ns)
         return "finished"
 
 
 def setup(ctx: ServiceContext):
     player = Player(ctx)
+    player.telemetry = open_telemetry(ctx.settings, NAME)
     ctx.detail_fn = player.detail
     ctx.state = "starting" if player.path is not None else "no feed"
     return player.run

@@ -8,7 +8,9 @@ numpy, onnxruntime or torch load (BLAS and the runtimes read them once):
 - throughput: two such workers at once, one per core, frames per second in total (>= 90);
 - network: onnxruntime against eager torch on the same normalised clouds, batch 1 and batch 8,
   one thread each (targets >= 1.5x and >= 2.5x). Needs torch (the ``train`` extra); without it
-  the comparison is reported as unavailable, not guessed.
+  the comparison is reported as unavailable, not guessed;
+- bus: a depth frame published -> its GraspEstimates received, through a real classifier
+  service process over loopback Zenoh at 30 fps (target p99 <= 30 ms).
 """
 
 from __future__ import annotations
@@ -111,6 +113,57 @@ def worker_network(model_path: str, n: int) -> dict:
     return out
 
 
+def bus_latency(model: Path, feed: Path, n: int = 300, rate_hz: float = 30.0) -> dict:
+    """Depth frame published -> GraspEstimate received, across processes over loopback Zenoh.
+
+    This process plays the feed's frames at ``rate_hz`` with fresh CLOCK_MONOTONIC stamps
+    (system-wide on Linux); a real classifier service answers; the latency of a frame is the
+    time from its publication to the arrival of its last hand's estimate.
+    """
+    from services.bus_bench import free_port
+    from shared import topics
+    from shared.bus import Bus, wait_for
+    from shared.settings import BusSettings, ClassifierSettings, Settings
+
+    info, frames = _frames(feed)
+    port = free_port()
+    cell = f"clsbench{port}"
+    env = dict(os.environ, **THREAD_ENV, HANDOVER_CELL=cell, HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{port}"]', HANDOVER_CLASSIFIER__MODEL=str(model))
+    proc = subprocess.Popen([sys.executable, "-m", "services.classifier"], env=env, stderr=subprocess.DEVNULL)
+    bus = Bus(Settings(cell=cell, bus=BusSettings(connect=[f"tcp/127.0.0.1:{port}"]), classifier=ClassifierSettings(model=model)), "classifier_bench")
+    got: dict[int, list[int]] = {}
+    bus.subscribe(topics.GRASP, lambda e: got.setdefault(e.source_stamp_ns, []).append(time.monotonic_ns()))
+    try:
+        if not wait_for(lambda: "classifier" in bus.alive(timeout=0.5), 30):
+            raise RuntimeError("the classifier service did not come up")
+        sent = []
+        period = 1.0 / rate_hz
+        next_t = time.monotonic()
+        for i in range(n + 10):
+            depth, body = frames[i % len(frames)]
+            stamp = time.monotonic_ns()
+            bus.publish(topics.CAMERA_INFO, info.model_copy(update={"stamp_ns": stamp, "cell": cell}))
+            bus.publish(topics.BODY, body.model_copy(update={"stamp_ns": stamp, "cell": cell}))
+            bus.publish(topics.DEPTH, depth.model_copy(update={"stamp_ns": stamp, "cell": cell}))
+            if i >= 10:  # the first frames warm the service up
+                sent.append(stamp)
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        wait_for(lambda: all(s in got for s in sent[-5:]), 3)
+    finally:
+        bus.close()
+        proc.terminate()
+        proc.wait(timeout=10)
+    lat = [(max(got[s]) - s) / 1e6 for s in sent if s in got]
+    return {
+        "frames": len(sent),
+        "answered": len(lat),
+        "rate_hz": rate_hz,
+        "p50_ms": float(np.percentile(lat, 50)) if lat else None,
+        "p99_ms": float(np.percentile(lat, 99)) if lat else None,
+    }
+
+
 def _spawn(args: list[str]) -> subprocess.Popen:
     env = dict(os.environ, **THREAD_ENV)
     return subprocess.Popen([sys.executable, "-m", "services.classifier.bench", *args], env=env, stdout=subprocess.PIPE, text=True)
@@ -133,13 +186,16 @@ def run(model: Path, feed: Path = DEFAULT_FEED, frames: int = 300, network_runs:
     # throughput from the workers' own loops (start-up and feed decoding excluded)
     thr = sum(frames / r["wall_s"] for r in results)
     net = _collect(_spawn(["network", str(model), str(network_runs)]))
+    over_bus = bus_latency(model, feed, frames)
     return {
         "model": str(model),
         "feed": str(feed),
         "one_thread": {"frames": frames, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "hands_per_frame": 2},
         "two_cores": {"workers": 2, "frames_per_s": thr, "wall_s_with_startup": wall},
         "network": net,
+        "bus": over_bus,
         "targets": {
+            "bus_p99_ms<=30": over_bus["p99_ms"] is not None and over_bus["p99_ms"] <= 30.0,
             "p50_ms<=10": float(np.percentile(t, 50)) <= 10.0,
             "fps>=90": thr >= 90.0,
             "ort_vs_torch_batch1>=1.5": None if net["batch1"]["speedup"] is None else net["batch1"]["speedup"] >= 1.5,

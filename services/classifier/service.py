@@ -21,6 +21,7 @@ from services.classifier.model import DEFAULT_MODEL, GraspModel, ModelError
 from shared import topics
 from shared.messages import BodyFrame
 from shared.runtime import ServiceContext, service_main
+from shared.telemetry import open_telemetry
 
 NAME = "classifier"
 BODY_WAIT_S = 0.02
@@ -44,6 +45,7 @@ def setup(ctx: ServiceContext):
         log.error("%s", exc)
         return None
     core = Classifier(model, cfg)
+    telemetry = open_telemetry(ctx.settings, NAME)
     depth = ctx.bus.latest(topics.DEPTH)
     info = ctx.bus.latest(topics.CAMERA_INFO)
     bodies: deque[BodyFrame] = deque(maxlen=32)
@@ -89,6 +91,7 @@ def setup(ctx: ServiceContext):
             latencies.append((time.perf_counter() - t0) * 1e3)
             for e in estimates:
                 ctx.bus.publish(topics.GRASP, e)
+            telemetry.classified(frame, body, cam, estimates, core.radius)  # off: returns at once
             counts["frames"] += 1
             counts["estimates"] += len(estimates)
             ctx.state = "running"

@@ -1,11 +1,100 @@
-"""The panel service shell: joins the bus, declares its liveliness token and reports its
-ServiceStatus once a second. Its core arrives with its own issue; until then it publishes its
-status and nothing else (no invented data)."""
+"""The panel shell: the bus into the store, the store out over HTTP, telemetry mirrored.
 
-from shared.runtime import service_main
+It subscribes to what the page shows (heartbeats and liveliness through
+``shared.health.HealthMonitor``, grasp estimates, the tasker's state, the robot's state, trial
+records, controls) and feeds :class:`~services.panel.app.PanelStore`; it serves
+:func:`~services.panel.app.create_app` with uvicorn on ``panel.host:panel.port`` (127.0.0.1
+unless configured).
+
+Why uvicorn runs on a thread. ``shared.runtime`` owns SIGTERM/SIGINT for every service (a
+wakeup pipe that sets the stop event). uvicorn installs its own handlers only when it runs on
+the main thread, so on a worker thread it leaves ours alone; the main loop waits for the stop
+event and then asks uvicorn to exit, with a short graceful timeout so open event streams do not
+hold the process past the 2 s every service stops within.
+
+Why the panel mirrors the robot and the operator into telemetry. It already hears RobotState and
+TaskerState for the page, so with telemetry on it draws the robot from its URDF at the state's
+joints and logs each operator change: the recording shows them whatever the other services log.
+
+Token. ``panel.token`` when set; else one is generated and printed (stdout and the log), since
+the person at the page needs it to press a button.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import uvicorn
+
+from services.panel.app import BusOutbox, PanelStore, create_app, new_token
+from shared import topics
+from shared.health import HealthMonitor
+from shared.runtime import ServiceContext, service_main
+from shared.telemetry import open_telemetry
 
 NAME = "panel"
+log = logging.getLogger("handover.panel")
+
+
+def setup(ctx: ServiceContext):
+    cfg = ctx.settings.panel
+    telemetry = open_telemetry(ctx.settings, NAME)
+    telemetry.robot_model()
+    health = HealthMonitor(ctx.bus)
+    store = PanelStore(ctx.settings, health, telemetry)
+    bus = ctx.bus
+    bus.subscribe(topics.STATUS, store.on_status)
+    bus.watch_alive(store.on_alive)
+    bus.subscribe(topics.GRASP, store.on_grasp)
+    bus.subscribe(topics.TASKER_STATE, store.on_tasker)
+    bus.subscribe(topics.ROBOT_STATE, store.on_robot)
+    bus.subscribe(topics.TRIAL, store.on_trial)
+    bus.subscribe(topics.CONTROL, store.on_control)
+
+    token = cfg.token
+    if not token:
+        token = new_token()
+        print(f"panel token (HANDOVER_PANEL__TOKEN): {token}", flush=True)
+        log.warning("no panel.token set: generated one for this run: %s", token)
+    shutdown = threading.Event()
+    app = create_app(store, BusOutbox(bus, health), token, shutdown)
+    server = uvicorn.Server(uvicorn.Config(
+        app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False, lifespan="off",
+        timeout_graceful_shutdown=1, timeout_keep_alive=5,
+    ))
+    state = {"error": None}
+
+    def serve() -> None:
+        try:
+            server.run()
+        except BaseException as exc:  # e.g. the port is taken: say so in the heartbeat, stay alive
+            state["error"] = f"{type(exc).__name__}: {exc}"
+        if not ctx.stop.is_set() and not server.started:
+            ctx.state = f"http failed: {state['error'] or 'could not bind'} on {cfg.host}:{cfg.port}"
+            ctx.bus.counters.last_error = ctx.state
+            log.error("%s", ctx.state)
+
+    web = threading.Thread(target=serve, name="panel-http", daemon=True)
+    ctx.detail_fn = lambda: {
+        "url": f"http://{cfg.host}:{cfg.port}/",
+        "http": "up" if server.started else "down",
+        "version": store.version,
+        "trials": store.trials_version,
+        "telemetry": ctx.settings.telemetry.sink,
+    }
+
+    def loop() -> None:
+        web.start()
+        log.info("panel on http://%s:%d/ (cell %s)", cfg.host, cfg.port, ctx.settings.cell)
+        ctx.stop.wait()
+        shutdown.set()
+        server.should_exit = True
+        web.join(timeout=1.5)
+        telemetry.close()
+
+    return loop
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main(NAME, None, argv)
+    return service_main(NAME, setup, argv)

@@ -28,6 +28,7 @@ from services.planner.core import Planner
 from shared import topics
 from shared.messages import PlanRequest, PlanResult
 from shared.runtime import ServiceContext, service_main
+from shared.telemetry import Telemetry, open_telemetry
 
 NAME = "planner"
 WINDOW = 500
@@ -41,8 +42,9 @@ log = logging.getLogger("handover.planner")
 class PlannerWorker:
     """One thread that owns a Planner and serves a bounded queue of requests."""
 
-    def __init__(self, planner: Planner, depth: int, stop: threading.Event):
+    def __init__(self, planner: Planner, depth: int, stop: threading.Event, telemetry: Telemetry | None = None):
         self.planner = planner
+        self.telemetry = telemetry or Telemetry(NAME)
         self._queue: queue.Queue[tuple[PlanRequest, Future]] = queue.Queue(maxsize=depth)
         self._stop = stop
         self._lock = threading.Lock()
@@ -70,6 +72,7 @@ class PlannerWorker:
                 self.latencies.append(result.planning_time_s)
                 self.counts["ok" if result.ok else "failed"] += 1
             future.set_result(result)
+            self.telemetry.planned(request, result, self.planner.settings.approach_cone_deg)  # after the reply; off: no work
 
     def handle(self, request: PlanRequest) -> PlanResult:
         """The queryable's handler (runs on a Zenoh thread)."""
@@ -98,7 +101,8 @@ class PlannerWorker:
 
 def setup(ctx: ServiceContext):
     """Wire a Planner to the bus: the worker, the queryable, the heartbeat figures."""
-    worker = PlannerWorker(Planner(ctx.settings.planner), ctx.settings.planner.queue_depth, ctx.stop)
+    worker = PlannerWorker(Planner(ctx.settings.planner), ctx.settings.planner.queue_depth, ctx.stop,
+                           open_telemetry(ctx.settings, NAME))
     ctx.bus.queryable(topics.PLAN, worker.handle)
     ctx.detail_fn = worker.detail
     log.info("planner ready: standoff %.2f m, motion resolution %.3f m, budget cap %.1f s",

@@ -1,11 +1,106 @@
-"""The robot_sim service shell: joins the bus, declares its liveliness token and reports its
-ServiceStatus once a second. Its core arrives with its own issue; until then it publishes its
-status and nothing else (no invented data)."""
+"""The robot_sim shell: the stand-in for the Franka driver on the bus.
 
-from shared.runtime import service_main
+The interface a real driver must keep (and all it must keep):
+
+- subscribe ``robot/command`` (RobotCommand): ``trajectory`` (time-parameterized joint
+  trajectory, started only at rest and near its first point), ``gripper`` (width, speed),
+  ``stop`` (smooth; ``estop`` latches until a stop with ``reset``). Refused commands are
+  reported, never half-executed.
+- publish ``robot/state`` (RobotState) at ``robot_sim.rate_hz`` (>= 100 Hz): joints, gripper
+  width and whether it holds something, mode, trajectory progress, last accepted and last
+  refused command with the reason.
+
+Simulation only: it also reads ``truth`` (the world's block pose) to decide whether the closing
+gripper holds the block, and publishes where the block is. The loop runs in the main thread at
+a fixed period on the monotonic clock, applying queued commands first, then stepping the core
+by the elapsed time in sub-steps of at most one period, then publishing. Commands arrive on
+Zenoh's thread and only go into a bounded queue there.
+
+Status detail: the measured loop rate, the core's counts (accepted, refused, stops, grasps
+held, closes on nothing), the mode, and the last refusal.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import deque
+
+from services.robot_sim.core import RobotSim
+from shared import topics
+from shared.messages import RobotCommand
+from shared.runtime import ServiceContext, service_main
 
 NAME = "robot_sim"
+QUEUE_DEPTH = 256
+"""Commands waiting for the next control step (far more than a 10 Hz executive sends)."""
+MAX_LAG_PERIODS = 5
+"""Fallen this many periods behind (a stalled machine): restart the schedule, do not catch up."""
+
+log = logging.getLogger("handover.robot_sim")
+
+
+def setup(ctx: ServiceContext):
+    cfg = ctx.settings.robot_sim
+    sim = RobotSim(cfg)
+    commands: queue.Queue[RobotCommand] = queue.Queue(maxsize=QUEUE_DEPTH)
+    truth = ctx.bus.latest(topics.TRUTH)
+    ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
+    dropped = {"commands": 0}
+
+    def on_command(cmd: RobotCommand) -> None:
+        try:
+            commands.put_nowait(cmd)
+        except queue.Full:
+            dropped["commands"] += 1
+            ctx.bus.counters.error("RobotCommand", "command queue full: dropped", decode_error=False)
+
+    ctx.bus.subscribe(topics.ROBOT_COMMAND, on_command)
+
+    def detail() -> dict:
+        t = list(ticks)
+        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+        return {"rate_hz": round(rate, 1), "mode": sim.mode, "gripper_width": round(sim.width, 4),
+                "holding": int(sim.holding), "dropped_commands": dropped["commands"],
+                "last_refusal": sim.rejected_reason or None, **sim.counts}
+
+    ctx.detail_fn = detail
+    period = 1.0 / cfg.rate_hz
+
+    def loop() -> None:
+        last = next_at = time.monotonic()
+        while not ctx.stop.is_set():
+            while True:
+                try:
+                    cmd = commands.get_nowait()
+                except queue.Empty:
+                    break
+                ack = sim.command(cmd)
+                if not ack.accepted:
+                    ctx.bus.counters.error("RobotCommand refused", f"{cmd.command_id}: {ack.reason}", decode_error=False)
+                    log.warning("refused %s %s: %s", cmd.kind, cmd.command_id, ack.reason)
+            seen = truth.take(timeout=0)
+            if seen is not None:
+                sim.observe_truth(seen)
+            now = time.monotonic()
+            elapsed, last = now - last, now
+            while elapsed > 1e-9:
+                d = min(elapsed, period)
+                sim.step(d)
+                elapsed -= d
+            ctx.bus.publish(topics.ROBOT_STATE, sim.state(time.time_ns(), ctx.settings.cell))
+            ticks.append(now)
+            ctx.state = sim.mode
+            next_at += period
+            wait = next_at - time.monotonic()
+            if wait < -MAX_LAG_PERIODS * period:
+                next_at = time.monotonic()
+            elif wait > 0:
+                ctx.stop.wait(wait)
+
+    return loop
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main(NAME, None, argv)
+    return service_main(NAME, setup, argv)

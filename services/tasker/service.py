@@ -1,11 +1,190 @@
-"""The tasker service shell: joins the bus, declares its liveliness token and reports its
-ServiceStatus once a second. Its core arrives with its own issue; until then it publishes its
-status and nothing else (no invented data)."""
+"""The tasker shell: the executive at ``tasker.tick_hz`` (10 Hz) on the bus.
 
-from shared.runtime import service_main
+Inputs are "latest value" slots filled on Zenoh's threads, each stamped with the monotonic
+time it arrived (the executive judges staleness by arrival, not by the sender's stamp: a replayed
+recording's stamps are from the day it was recorded). Control messages queue up and are all
+handed to the next tick. Each tick runs in the main thread on an absolute schedule
+(``t0 + k / tick_hz``, so lateness does not accumulate), builds the Observation, calls
+``Executive.tick`` and sends what comes back.
+
+Plans never block the tick: a PlanRequest goes to one worker thread, which queries the planner's
+queryable and puts the reply (or the query's error) on a queue the next tick drains. The core
+keeps at most one request outstanding and gives up on one that is not answered in time.
+
+Status detail: the operator, the trial, tick count, tick jitter p50 / p99 / max (ms, lateness
+of each tick against its slot over the last ``JITTER_WINDOW`` ticks), tick compute time p99,
+trials finished and the core's counters.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from services.tasker.core import Executive, Observation, PlanReply, Seen
+from shared import topics
+from shared.bus import BusError
+from shared.codec import DecodeError
+from shared.messages import (
+    Control,
+    PlanRequest,
+    PlanResult,
+    RobotCommand,
+    TaskerState,
+    TrialRecord,
+)
+from shared.runtime import ServiceContext, service_main
 
 NAME = "tasker"
+JITTER_WINDOW = 600
+"""Ticks kept for the jitter percentiles (a minute at 10 Hz)."""
+MAX_LAG_TICKS = 5
+"""Fallen this many ticks behind (a stalled machine): restart the schedule rather than burst."""
+
+log = logging.getLogger("handover.tasker")
+
+
+class Inputs:
+    """Latest-value slots with arrival times, filled by Zenoh callbacks."""
+
+    def __init__(self, ctx: ServiceContext):
+        self._lock = threading.Lock()
+        self.estimates: dict[str, Seen] = {}
+        self.body = self.robot = self.truth = None
+        self.camera = None
+        self.controls: list[Control] = []
+        bus = ctx.bus
+        bus.subscribe(topics.GRASP, self._estimate)
+        bus.subscribe(topics.BODY, lambda m: self._set("body", m))
+        bus.subscribe(topics.ROBOT_STATE, lambda m: self._set("robot", m))
+        bus.subscribe(topics.TRUTH, lambda m: self._set("truth", m))
+        bus.subscribe(topics.CAMERA_INFO, lambda m: self._set("camera", m, stamped=False))
+        bus.subscribe(topics.CONTROL, self._control)
+
+    def _estimate(self, est) -> None:
+        with self._lock:
+            self.estimates[est.side] = Seen(est, time.monotonic())
+
+    def _set(self, name: str, msg, stamped: bool = True) -> None:
+        with self._lock:
+            setattr(self, name, Seen(msg, time.monotonic()) if stamped else msg)
+
+    def _control(self, c: Control) -> None:
+        with self._lock:
+            self.controls.append(c)
+
+    def observation(self, replies: list[PlanReply]) -> Observation:
+        with self._lock:
+            controls, self.controls = self.controls, []
+            return Observation(estimates=dict(self.estimates), body=self.body, camera=self.camera, robot=self.robot,
+                               truth=self.truth, plan_replies=replies, controls=controls)
+
+
+class PlanWorker:
+    """One thread that sends PlanRequests to the planner and queues the replies."""
+
+    def __init__(self, ctx: ServiceContext):
+        self._ctx = ctx
+        self.requests: queue.Queue[PlanRequest] = queue.Queue()
+        self.replies: queue.Queue[PlanReply] = queue.Queue()
+        self.latencies: deque[float] = deque(maxlen=200)
+        threading.Thread(target=self._run, name="tasker-plans", daemon=True).start()
+
+    def _run(self) -> None:
+        ctx = self._ctx
+        slack = ctx.settings.tasker.plan_reply_slack_s
+        while not ctx.stop.is_set():
+            try:
+                req = self.requests.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            t0 = time.monotonic()
+            try:
+                res = ctx.bus.query(topics.PLAN, req, PlanResult, timeout=req.time_budget_s + slack)
+                reply = PlanReply(req.request_id, res)
+            except BusError as exc:
+                reply = PlanReply(req.request_id, None, str(exc))
+            except DecodeError as exc:  # a reply that does not decode: counted, the executive retries
+                ctx.bus.counters.error("PlanResult", f"{type(exc).__name__}: {exc}", decode_error=False)
+                reply = PlanReply(req.request_id, None, f"{type(exc).__name__}: {exc}")
+            self.latencies.append(time.monotonic() - t0)
+            self.replies.put(reply)
+
+    def drain(self) -> list[PlanReply]:
+        out = []
+        while True:
+            try:
+                out.append(self.replies.get_nowait())
+            except queue.Empty:
+                return out
+
+
+def setup(ctx: ServiceContext):
+    cfg = ctx.settings.tasker
+    core = Executive(cfg, cell=ctx.settings.cell, method=cfg.method, scenario=cfg.scenario)
+    inputs = Inputs(ctx)
+    worker = PlanWorker(ctx)
+    lateness: deque[float] = deque(maxlen=JITTER_WINDOW)
+    compute: deque[float] = deque(maxlen=JITTER_WINDOW)
+    last = {"operator": "", "trial": ""}
+
+    def detail() -> dict:
+        late = np.asarray(lateness) * 1e3 if lateness else None
+        comp = np.asarray(compute) * 1e3 if compute else None
+        pct = (lambda a, p: None if a is None else round(float(np.percentile(a, p)), 2))
+        return {"operator": last["operator"], "trial": last["trial"] or None, "ticks": core.tick_count,
+                "method": core.method, "tick_jitter_p50_ms": pct(late, 50), "tick_jitter_p99_ms": pct(late, 99),
+                "tick_jitter_max_ms": None if late is None else round(float(late.max()), 2),
+                "tick_compute_p99_ms": pct(comp, 99), "trials_done": len(core.records), **core.counts}
+
+    ctx.detail_fn = detail
+    period = 1.0 / cfg.tick_hz
+
+    def send(msgs) -> None:
+        for m in msgs:
+            if isinstance(m, RobotCommand):
+                ctx.bus.publish(topics.ROBOT_COMMAND, m)
+            elif isinstance(m, PlanRequest):
+                worker.requests.put(m)
+            elif isinstance(m, TaskerState):
+                ctx.bus.publish(topics.TASKER_STATE, m)
+            elif isinstance(m, TrialRecord):
+                log.info("trial %s ended: %s (%.1f s)", m.trial_id, m.outcome, m.trial_duration_s or 0.0)
+                ctx.bus.publish(topics.TRIAL, m)
+
+    def loop() -> None:
+        t0 = time.monotonic()
+        k = 0
+        while not ctx.stop.is_set():
+            slot = t0 + k * period
+            wait = slot - time.monotonic()
+            if wait > 0 and ctx.stop.wait(wait):
+                break
+            now = time.monotonic()
+            if now - slot > MAX_LAG_TICKS * period:  # stalled: start a new schedule
+                t0, k, slot = now, 0, now
+            lateness.append(now - slot)
+            try:
+                out = core.tick(inputs.observation(worker.drain()), now)
+            except Exception as exc:  # a bug on odd input must not end the loop: count it, go on
+                ctx.bus.counters.error("tick", f"{type(exc).__name__}: {exc}", decode_error=False)
+                log.exception("tick %d failed", core.tick_count)
+                out = []
+            send(out)
+            compute.append(time.monotonic() - now)
+            st = out[-1] if out and isinstance(out[-1], TaskerState) else None
+            if st is not None:
+                last["operator"], last["trial"] = st.operator, st.trial_id
+                ctx.state = st.operator
+            k += 1
+
+    return loop
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main(NAME, None, argv)
+    return service_main(NAME, setup, argv)

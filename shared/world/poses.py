@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES, canonical_grasp
-from shared.world.hand import JOINT_LIMITS, HandModel, check_side, mirror, rot_x, rot_y, rot_z
+from shared.world.hand import JOINT_LIMITS, HandModel, check_side, mirror, rot_x, rot_z
 
 CONTACT_TOL = 0.0008
 """A digit touches the block when the gap is at most this (m)."""
@@ -400,7 +400,6 @@ def _on_open_palm(hand: HandModel, solver: _Solver, rng):
 
 def _pinch(label: str, hand: HandModel, solver: _Solver, rng):
     """Thumb against one or two fingertips, the block standing out from the pinch."""
-    HL = hand.hand_length
     ang = np.zeros((5, 4))
     n_fingers = {"pinch-bottom": rng.choice([1, 2], p=[0.6, 0.4]), "pinch-top": 2, "pinch-side": rng.choice([1, 2], p=[0.3, 0.7])}[label]
     pinchers = [0, 1] + ([2] if n_fingers == 2 else [])

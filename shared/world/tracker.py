@@ -21,11 +21,10 @@ The 32-joint order itself lives in :mod:`shared.body`, which run-time code impor
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 
-from shared.body import HAND_JOINTS, JOINTS, Joint
+from shared.body import HAND_JOINTS, Joint
 from shared.geometry import quat_xyzw
 
 CONFIDENCE_NONE, CONFIDENCE_LOW, CONFIDENCE_MEDIUM, CONFIDENCE_HIGH = 0, 1, 2, 3

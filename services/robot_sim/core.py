@@ -1,0 +1,344 @@
+"""The robot stand-in's pure core: ``RobotSim.command(cmd)``, ``RobotSim.step(dt)``, ``state()``.
+
+It plays the part of the Franka driver (franka_ros / libfranka) behind the same messages, so a
+real driver replaces only the shell. No bus, no clock, no threads: simulated time advances only
+in :meth:`RobotSim.step`.
+
+The arm
+  A trajectory command is checked against shared.panda's limits before it is accepted: every
+  position inside [Q_MIN, Q_MAX], every sampled velocity and the velocity implied by successive
+  positions within V_MAX, the acceleration implied by successive velocities within A_MAX (all
+  with ``limit_slack`` for sampling), at rest at both ends, starting within
+  ``start_tolerance_rad`` of where the arm is, and only while the arm is still. A refused
+  command leaves the robot as it was and the reason goes out in RobotState
+  (``rejected_command_id``, ``rejected_reason``) and the service's status.
+  Between samples the velocity is interpolated linearly (so the acceleration is each segment's
+  mean, which the check bounds by A_MAX, and the velocity is continuous), and the position is
+  its integral plus a linear share of what that integral misses of the next sample (so the arm
+  lands on every sample exactly; the share peaked at 0.025 rad/s over 200 random planner
+  trajectories at 10 ms, and is not reported in ``dq``). A Hermite cubic through the same samples overshoots ruckig's
+  bang-bang acceleration by up to 1.5x at each switch, and a quadratic per segment makes the
+  velocity jump at every sample.
+A stop
+  decelerates all joints together along the current direction of motion, the slowest-to-stop
+  joint at ``stop_decel_fraction`` of its A_MAX, so every joint is within its limit and they
+  all come to rest at the same instant (like Franka's category-1 stop, the path leaves the
+  trajectory only along its tangent). A stop is the arm's; the gripper is a device of its own
+  and goes on. ``estop`` stops both and latches: every command but a stop with ``reset`` is
+  refused until then.
+The gripper
+  moves at the commanded speed towards the commanded width, with the width as feedback. While
+  it closes, the block from the world's truth (the holding hand's ``object_pose``) is tested
+  against the fingers at the TCP (FK of q): when the block lies between the pads, the fingers
+  stop on it (width = the block's extent along the closing axis) and the block is attached to
+  the TCP from then on, whatever the recording's hand does (a replayed person never lets go).
+  Opening past the block releases it; it falls straight down onto the table (z = 0). Without
+  truth (a feed without it, a real camera) nothing is ever between the fingers: they close fully.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.geometry import quat_matrix
+from shared.messages import RobotCommand, RobotState, Trajectory, Truth
+from shared.panda import (
+    A_MAX,
+    GRIPPER_WIDTH_MAX,
+    GRIPPER_WIDTH_MIN,
+    Q_HOME,
+    Q_MAX,
+    Q_MIN,
+    V_MAX,
+    tcp_pose,
+)
+from shared.settings import RobotSimSettings
+
+AT_REST = 1e-3
+"""Joint speed (rad/s) below which a trajectory end or the arm counts as at rest."""
+LIMIT_EPS = 1e-6
+"""Rounding allowance (rad) on the position limits."""
+TABLE_TOP = 0.0
+"""panda_link0's z of the table top: where a released block lands."""
+
+
+@dataclass(frozen=True)
+class Ack:
+    """What became of a command: accepted, or refused with the reason."""
+
+    accepted: bool
+    reason: str = ""
+
+
+def check_trajectory(traj: Trajectory, q: np.ndarray, dq: np.ndarray, start_tol: float, slack: float) -> str | None:
+    """Why the arm at (q, dq) may not run ``traj`` (None: it may). Limits from shared.panda."""
+    n = len(traj.times)
+    if n < 1:
+        return "empty trajectory"
+    t, P, V = np.asarray(traj.times), np.asarray(traj.positions), np.asarray(traj.velocities)
+    if t[0] < 0:
+        return f"first time {t[0]:.3f} s is negative"
+    low, high = np.argwhere(P < Q_MIN - LIMIT_EPS), np.argwhere(P > Q_MAX + LIMIT_EPS)
+    for bad, bound in ((low, Q_MIN), (high, Q_MAX)):
+        if len(bad):
+            k, j = (int(v) for v in bad[0])
+            return f"sample {k}: joint {j + 1} at {P[k, j]:.4f} rad is outside [{Q_MIN[j]:.4f}, {Q_MAX[j]:.4f}]"
+    vlim = V_MAX * (1 + slack)
+    over = np.argwhere(np.abs(V) > vlim)
+    if len(over):
+        k, j = (int(v) for v in over[0])
+        return f"sample {k}: joint {j + 1} velocity {V[k, j]:.3f} rad/s exceeds V_MAX {V_MAX[j]:.3f}"
+    if n > 1:
+        dt = np.diff(t)[:, None]
+        implied = np.abs(np.diff(P, axis=0)) / dt
+        over = np.argwhere(implied > vlim + 1e-9)
+        if len(over):
+            k, j = (int(v) for v in over[0])
+            return f"samples {k}-{k + 1}: joint {j + 1} moves at {implied[k, j]:.3f} rad/s, over V_MAX {V_MAX[j]:.3f}"
+        acc = np.abs(np.diff(V, axis=0)) / dt
+        over = np.argwhere(acc > A_MAX * (1 + slack) + 1e-9)
+        if len(over):
+            k, j = (int(v) for v in over[0])
+            return f"samples {k}-{k + 1}: joint {j + 1} accelerates at {acc[k, j]:.2f} rad/s^2, over A_MAX {A_MAX[j]:.2f}"
+    if np.abs(V[0]).max() > AT_REST or np.abs(V[-1]).max() > AT_REST:
+        return "a trajectory must start and end at rest"
+    gap = np.abs(P[0] - q)
+    if gap.max() > start_tol:
+        j = int(gap.argmax())
+        return f"starts {gap[j]:.4f} rad from the arm at joint {j + 1} (tolerance {start_tol:.4f})"
+    if np.abs(dq).max() > AT_REST:
+        return "the arm is moving: stop it first"
+    return None
+
+
+def _extent(R: np.ndarray, size: float) -> np.ndarray:
+    """Extent (3,) of a cube of edge ``size`` with axes R, along the axes of the frame R is in."""
+    return np.abs(R) @ np.full(3, size)
+
+
+class RobotSim:
+    """A simulated Panda with its gripper (see the module docstring)."""
+
+    def __init__(self, settings: RobotSimSettings | None = None, q0=Q_HOME):
+        self.settings = settings or RobotSimSettings()
+        self.t = 0.0
+        """Simulated seconds since construction."""
+        self.q = np.array(q0, dtype=float)
+        self.dq = np.zeros(7)
+        self.mode = "idle"
+        self.width = float(self.settings.gripper_width_m)
+        self._grip_target = self.width
+        self._grip_speed = 0.1
+        self._close_from = self.width
+        self._held_width = 0.0
+        self.holding = False
+        self._traj: Trajectory | None = None
+        self._traj_t = 0.0
+        self._traj_id = ""
+        self._progress = 0.0
+        self._decel: np.ndarray | None = None
+        self._stop_left = 0.0
+        self._latched = False
+        self.last_command_id = ""
+        self.rejected_command_id = ""
+        self.rejected_reason = ""
+        self._truth: Truth | None = None
+        self._truth_t = -math.inf
+        self._attached: np.ndarray | None = None
+        """The block's pose in the TCP frame while attached."""
+        self.object_position: np.ndarray | None = None
+        self.counts = {"accepted": 0, "refused": 0, "trajectories": 0, "stops": 0, "grasps_held": 0, "closed_empty": 0}
+
+    # -- inputs ---------------------------------------------------------------------------------
+
+    def observe_truth(self, truth: Truth) -> None:
+        """The world's latest truth (the holding hand's block pose), stamped with sim time."""
+        self._truth, self._truth_t = truth, self.t
+
+    def command(self, cmd: RobotCommand) -> Ack:
+        """Apply one command now; refused ones change nothing but the rejection fields."""
+        reason = self._refusal(cmd)
+        if reason is not None:
+            self.rejected_command_id, self.rejected_reason = cmd.command_id, reason
+            self.counts["refused"] += 1
+            return Ack(False, reason)
+        self.counts["accepted"] += 1
+        self.last_command_id = cmd.command_id
+        if cmd.kind == "stop":
+            self.counts["stops"] += 1
+            if cmd.reset:
+                self._latched = False
+                if self.mode == "estopped":
+                    self.mode = "idle"
+            else:
+                self._begin_stop(latch=cmd.estop)
+        elif cmd.kind == "trajectory":
+            self.counts["trajectories"] += 1
+            self._traj, self._traj_t, self._traj_id, self._progress = cmd.trajectory, 0.0, cmd.trajectory.trajectory_id, 0.0
+            self.mode = "executing"
+        else:
+            self._grip_target = float(np.clip(cmd.gripper_width, GRIPPER_WIDTH_MIN, GRIPPER_WIDTH_MAX))
+            self._grip_speed = float(cmd.gripper_speed)
+            self._close_from = self.width
+        return Ack(True)
+
+    def _refusal(self, cmd: RobotCommand) -> str | None:
+        if cmd.kind == "stop":
+            if cmd.reset and cmd.estop:
+                return "a stop cannot both latch (estop) and reset"
+            return None
+        if self._latched:
+            return "estopped: send a stop with reset first"
+        if cmd.kind == "trajectory":
+            if self.mode in ("executing", "stopping"):
+                return f"busy ({self.mode} {self._traj_id or 'a stop'}): stop first"
+            s = self.settings
+            return check_trajectory(cmd.trajectory, self.q, self.dq, s.start_tolerance_rad, s.limit_slack)
+        return None
+
+    def _begin_stop(self, latch: bool) -> None:
+        self._traj = None
+        if latch:
+            self._latched = True
+            self._grip_target = self.width  # an estop freezes the fingers too; a stop is the arm's
+        speed = np.abs(self.dq)
+        if speed.max() <= AT_REST:
+            self.dq[:] = 0.0
+            self.mode = "estopped" if self._latched else "idle"
+            return
+        a = self.settings.stop_decel_fraction * A_MAX
+        self._stop_left = float(np.max(speed / a))
+        self._decel = -self.dq / self._stop_left
+        self.mode = "stopping"
+
+    # -- time -----------------------------------------------------------------------------------
+
+    def step(self, dt: float) -> None:
+        """Advance the simulation by ``dt`` seconds."""
+        if not dt > 0:
+            return
+        self.t += dt
+        if self.mode == "executing":
+            self._follow(dt)
+        elif self.mode == "stopping":
+            self._decelerate(dt)
+        self._gripper(dt)
+        if self._attached is not None:
+            self.object_position = (tcp_pose(self.q) @ self._attached)[:3, 3]
+
+    def _follow(self, dt: float) -> None:
+        traj = self._traj
+        t = np.asarray(traj.times)
+        self._traj_t += dt
+        tt = self._traj_t + float(t[0])
+        if tt >= t[-1] or len(t) == 1:
+            self.q = np.array(traj.positions[-1], dtype=float)
+            self.dq[:] = 0.0
+            self._progress = 1.0
+            self._traj = None
+            self.mode = "idle"
+            return
+        k = int(np.searchsorted(t, tt, side="right") - 1)
+        h = float(t[k + 1] - t[k])
+        tau = tt - float(t[k])
+        p0, p1 = traj.positions[k], traj.positions[k + 1]
+        v0, v1 = traj.velocities[k], traj.velocities[k + 1]
+        u = tau / h
+        miss = p1 - p0 - 0.5 * h * (v0 + v1)  # what integrating the linear velocity misses of p1
+        self.q = np.clip(p0 + v0 * tau + 0.5 * (v1 - v0) * tau * u + miss * u, Q_MIN, Q_MAX)
+        self.dq = v0 + (v1 - v0) * u
+        self._progress = min(1.0, (tt - float(t[0])) / max(float(t[-1] - t[0]), 1e-9))
+
+    def _decelerate(self, dt: float) -> None:
+        d = min(dt, self._stop_left)
+        self.q = self.q + self.dq * d + 0.5 * self._decel * d * d
+        self.dq = self.dq + self._decel * d
+        self._stop_left -= d
+        clipped = (self.q <= Q_MIN) | (self.q >= Q_MAX)
+        self.q = np.clip(self.q, Q_MIN, Q_MAX)
+        self.dq[clipped] = 0.0
+        if self._stop_left <= 1e-12:
+            self.dq[:] = 0.0
+            self._decel = None
+            self.mode = "estopped" if self._latched else "idle"
+
+    # -- the gripper ----------------------------------------------------------------------------
+
+    def _gripper(self, dt: float) -> None:
+        target = self._grip_target
+        if abs(target - self.width) < 1e-9:
+            return
+        step = self._grip_speed * dt
+        if target > self.width:  # opening
+            self.width = min(target, self.width + step)
+            if self._attached is not None and self.width > self._held_width + 1e-3:
+                self._release()
+            self.holding = False
+            return
+        if self.holding:  # already on the block: it blocks the fingers
+            self._grip_target = self.width
+            return
+        new = max(target, self.width - step)
+        grip = self._block_between_fingers()
+        if grip is not None and new <= grip[0]:
+            self.width, self._grip_target = grip[0], grip[0]
+            self._held_width = grip[0]
+            self.holding = True
+            self._attached = grip[1]
+            self.counts["grasps_held"] += 1
+            return
+        self.width = new
+        if self.width <= GRIPPER_WIDTH_MIN + 1e-9:
+            self.counts["closed_empty"] += 1
+
+    def _block_between_fingers(self) -> tuple[float, np.ndarray] | None:
+        """(width the fingers stop at, block pose in the TCP frame) when the truth's block lies
+        between the pads now (across the closing axis: within the opening the fingers started
+        closing from; along the other two: the pads overlap its faces), else None."""
+        truth = self._truth
+        if truth is None or self.t - self._truth_t > self.settings.truth_timeout_s:
+            return None
+        T_tcp = tcp_pose(self.q)
+        inv = np.linalg.inv(T_tcp)
+        best = None
+        size, margin = self.settings.block_size_m, self.settings.hold_margin_m
+        for hand in truth.hands:
+            if not hand.holding or hand.object_pose is None:
+                continue
+            T_obj = np.eye(4)
+            T_obj[:3, :3] = quat_matrix(hand.object_pose[3:])
+            T_obj[:3, 3] = hand.object_pose[:3]
+            local = inv @ T_obj
+            p, ext = local[:3, 3], _extent(local[:3, :3], size)
+            inside = (abs(p[0]) <= 0.5 * ext[0] + margin and abs(p[2]) <= 0.5 * ext[2] + margin
+                      and abs(p[1]) <= 0.5 * (self._close_from - ext[1]) + margin and ext[1] < self._close_from)
+            if inside and (best is None or np.linalg.norm(p) < np.linalg.norm(best[1][:3, 3])):
+                best = (float(min(ext[1], GRIPPER_WIDTH_MAX)), local)
+        return best
+
+    def _release(self) -> None:
+        T = tcp_pose(self.q) @ self._attached
+        half = 0.5 * _extent(T[:3, :3], self.settings.block_size_m)[2]
+        self.object_position = np.array([T[0, 3], T[1, 3], TABLE_TOP + half])
+        self._attached = None
+
+    # -- output ---------------------------------------------------------------------------------
+
+    @property
+    def gripper_moving(self) -> bool:
+        return abs(self._grip_target - self.width) > 1e-9
+
+    def state(self, stamp_ns: int, cell: str = "cell0") -> RobotState:
+        return RobotState(
+            stamp_ns=stamp_ns, cell=cell, q=tuple(float(v) for v in self.q), dq=tuple(float(v) for v in self.dq),
+            gripper_width=float(np.clip(self.width, GRIPPER_WIDTH_MIN, GRIPPER_WIDTH_MAX)),
+            gripper_moving=self.gripper_moving, gripper_holding=self.holding, mode=self.mode,
+            trajectory_id=self._traj_id, trajectory_progress=float(np.clip(self._progress, 0.0, 1.0)),
+            last_command_id=self.last_command_id, rejected_command_id=self.rejected_command_id,
+            rejected_reason=self.rejected_reason,
+            object_position=None if self.object_position is None else tuple(float(v) for v in self.object_position),
+            object_attached=self._attached is not None,
+        )

@@ -1,0 +1,776 @@
+"""The tasker's pure core: ``Executive.tick(observation, now) -> commands``.
+
+No Zenoh, no clock, no threads. The shell hands each tick an :class:`Observation` (the latest
+message of each input, each with the time the shell received it, plus the plan replies and
+control messages that came since the last tick) and the time now on its monotonic clock, and
+sends what comes back: RobotCommand, PlanRequest (the shell queries the planner on a worker
+thread and feeds the reply back as an observation), TaskerState (every tick) and TrialRecord
+(when a trial ends). The same core runs in the tests with scripted observations.
+
+One tick:
+
+1. controls (start, pause, resume, stop, estop, reset, set_method) and plan replies;
+2. perception: per hand, whether a fresh estimate (received within ``perception_timeout_s``)
+   sees it and how far it moved since the last tick; stale perception is no hand at all;
+3. memory upkeep: feasible goals for a block that has since moved more than
+   ``goal_tolerance_m`` are dropped; a goal whose block moved, whose trajectory was stopped or
+   refused, or whose start the robot has left, is marked invalid;
+4. the logical state, computed once: the paper's predicates (see :meth:`Executive.predicates`);
+5. the trial's bookkeeping (start, contacts, timeout, the person leaving);
+6. the RLDS rule (services.tasker.rlds) picks the operator; its policy runs;
+7. the trace (tick, time, operator, logical state) and a TaskerState record it.
+
+The executive stops the robot and holds while paused, stopped, estopped or without a robot
+state: those show as the operator names ``paused``, ``stopped``, ``estopped``, ``no robot``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.tasker import scene
+from services.tasker.operators import MEMORY, OPERATORS, PREDICATES
+from services.tasker.rlds import Executor, Status
+from services.tasker.trial import Trial
+from shared.body import HAND_JOINTS
+from shared.geometry import matrix_pose, pose_matrix
+from shared.messages import (
+    BodyFrame,
+    CameraInfo,
+    CandidateOutcome,
+    Control,
+    GraspEstimate,
+    Message,
+    PlanRequest,
+    PlanResult,
+    RobotCommand,
+    RobotState,
+    TaskerState,
+    Trajectory,
+    Truth,
+)
+from shared.panda import GRIPPER_WIDTH_MAX, Q_HOME, gripper_min_distance, tcp_pose
+from shared.settings import TaskerSettings
+
+SIDES = ("right", "left")
+"""Order of preference when both hands hold something (the paper's subjects use the right)."""
+FEASIBLE = ("ok", "plan_failed", "not_tried")
+"""Candidate outcomes that are feasible goals (IK, collision-free, camera sees the block)."""
+ACK_TIMEOUT_S = 1.0
+"""A command the robot has not acknowledged after this long is considered lost."""
+STOP_RESEND_S = 0.5
+"""Least time between two stop commands while the robot keeps moving."""
+CONTACT_RANGE_M = 0.3
+"""Hands farther than this from the TCP are not checked for contact."""
+TRUTH_TIMEOUT_S = 0.5
+"""Truth older than this is not used for contacts."""
+
+
+@dataclass
+class Seen:
+    """A message and when the shell received it (the executive's clock, seconds)."""
+
+    msg: Any
+    at: float
+
+
+@dataclass
+class PlanReply:
+    """The planner's answer to one request: a result, or the error the query ended with."""
+
+    request_id: str
+    result: PlanResult | None = None
+    error: str = ""
+
+
+@dataclass
+class Observation:
+    estimates: dict[str, Seen] = field(default_factory=dict)
+    """The latest GraspEstimate per side."""
+    body: Seen | None = None
+    camera: CameraInfo | None = None
+    robot: Seen | None = None
+    truth: Seen | None = None
+    plan_replies: list[PlanReply] = field(default_factory=list)
+    controls: list[Control] = field(default_factory=list)
+
+
+@dataclass
+class Goal:
+    """The adopted grasp: a planned path to its standoff and the approach to the grasp."""
+
+    candidate: CandidateOutcome
+    trajectory: Trajectory
+    approach: Trajectory
+    object_position: np.ndarray
+    T_standoff: np.ndarray
+    T_grasp: np.ndarray
+    method: str
+    reached: bool = False
+    grasped: bool = False
+    retreated: bool = False
+    spoiled: str = ""
+    """Why the goal can no longer be followed ("" while it can)."""
+
+    @property
+    def retreat(self) -> Trajectory:
+        """The approach backwards: grasp -> standoff along the checked straight line."""
+        a = self.approach
+        t = np.asarray(a.times)
+        return Trajectory(trajectory_id=f"retreat-{a.trajectory_id}", times=(t[-1] - t)[::-1].copy(),
+                          positions=np.asarray(a.positions)[::-1].copy(), velocities=-np.asarray(a.velocities)[::-1].copy())
+
+
+@dataclass
+class GoalSet:
+    """A grasp plan reply: the feasible goals (and a path to one, when the planner found it)."""
+
+    result: PlanResult
+    object_position: np.ndarray
+    method: str
+    tries: int
+    used: bool = False
+
+
+@dataclass
+class Motion:
+    command_id: str
+    trajectory_id: str
+    purpose: str
+    sent_at: float
+    acked: bool = False
+
+
+@dataclass
+class Pending:
+    request_id: str
+    purpose: str
+    sent_at: float
+    budget: float
+    object_position: np.ndarray | None = None
+    """Where the block was when the request was made (grasp requests)."""
+
+
+@dataclass
+class GripCommand:
+    command_id: str
+    width: float
+    sent_at: float
+    acked: bool = False
+
+
+@dataclass(frozen=True)
+class TraceEntry:
+    tick: int
+    time: float
+    operator: str
+    state: dict[str, bool]
+
+
+class Executive:
+    """The reactive handover executive (see the module docstring)."""
+
+    def __init__(self, settings: TaskerSettings | None = None, cell: str = "cell0", method: str = "ours",
+                 scenario: str = ""):
+        self.s = settings or TaskerSettings()
+        self.cell = cell
+        self.method = method
+        self.scenario = scenario
+        self.executor = Executor(OPERATORS, PREDICATES, MEMORY)
+        self.memory: dict[str, bool] = {k: False for k in MEMORY}
+        self.running = self.s.autostart
+        self.paused = False
+        self.estopped = False
+        self.tick_count = 0
+        self.trace: deque[TraceEntry] = deque(maxlen=self.s.trace_length)
+        self.records: list = []
+        self.counts = {"plan_requests": 0, "plan_errors": 0, "late_replies": 0, "lost_replies": 0, "commands": 0,
+                       "trials": 0, "bad_estimates": 0}
+        self._ids = 0
+        self.now = 0.0
+        self.note = ""
+        self._out: list[Message] = []
+        # perception
+        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None} for side in SIDES}
+        self.target: str | None = None
+        self.last_presented = -math.inf
+        """Last time a holding hand was stable over the table (for Wait's way home)."""
+        self.last_holding_hand = -math.inf
+        # memory objects behind the memory predicates
+        self.goal: Goal | None = None
+        self.goals: GoalSet | None = None
+        self.motion: Motion | None = None
+        self.gripper: GripCommand | None = None
+        self.pending: Pending | None = None
+        self.replies: dict[str, PlanReply] = {}
+        self.reply_object: dict[str, np.ndarray | None] = {}
+        self.joint_plans: dict[str, Trajectory] = {}
+        self.joint_people: dict[str, bool] = {}
+        self.drop_q: np.ndarray | None = None
+        self.plan_failed_at = -math.inf
+        self._joint_failed_at: dict[str, float] = {}
+        self._stop_sent_at = -math.inf
+        self.grasp_stage = "open"
+        self.trial: Trial | None = None
+        self._trials = 0
+        # the tick's view
+        self.obs = Observation()
+        self.robot: RobotState | None = None
+        self.q: np.ndarray | None = None
+        self.T_tcp: np.ndarray | None = None
+        self.estimate: GraspEstimate | None = None
+        self.T_object: np.ndarray | None = None
+        self.state: dict[str, bool] = {}
+
+    # == the tick ================================================================================
+
+    def tick(self, obs: Observation, now: float) -> list[Message]:
+        """One executive step at time ``now`` (seconds, the shell's monotonic clock)."""
+        self.obs, self.now, self._out, self.note = obs, now, [], ""
+        self.tick_count += 1
+        for c in obs.controls:
+            self._control(c)
+        self._replies(obs.plan_replies)
+        self._perceive()
+        self._upkeep()
+        self.state = self.predicates()
+        self._trial_upkeep()
+        name = self._select_and_run()
+        self.trace.append(TraceEntry(self.tick_count, now, name, dict(self.state)))
+        self._out.append(TaskerState(
+            stamp_ns=self._stamp(), cell=self.cell, tick=self.tick_count, operator=name, logical_state=dict(self.state),
+            method=self.method, paused=self.paused, trial_id=self.trial.trial_id if self.trial else "",
+            goal=self.goal.candidate if self.goal is not None else None, estopped=self.estopped, running=self.running,
+            note=self.note[:200]))
+        return self._out
+
+    def _select_and_run(self) -> str:
+        if self.estopped:
+            return "estopped"
+        if not self.running:
+            return "stopped"
+        if not self.state["robot_ok"]:
+            self.note = "no robot state"
+            return "no robot"
+        if self.paused:
+            self.halt()
+            return "paused"
+        choice = self.executor.choose(self.state)
+        if choice.interrupted:
+            self.note = f"{choice.interrupted} interrupted"
+        self.executor.run(choice, self, self.memory)
+        return choice.operator.name if choice.operator else "none"
+
+    # == inputs ==================================================================================
+
+    def _control(self, c: Control) -> None:
+        a = c.action
+        if a == "start":
+            self.running = True
+        elif a == "pause":
+            self.paused = True
+            self.halt(force=True)
+        elif a == "resume":
+            self.paused = False
+        elif a == "stop":
+            self.halt(force=True)
+            self._abort_all("stopped by the operator")
+            self.running = False
+        elif a == "estop":
+            self._send(RobotCommand(stamp_ns=self._stamp(), cell=self.cell, command_id=self._id("estop"), kind="stop",
+                                    estop=True))
+            self._abort_all("emergency stop")
+            self.estopped = True
+        elif a == "reset":
+            if self.estopped:
+                self._send(RobotCommand(stamp_ns=self._stamp(), cell=self.cell, command_id=self._id("reset"),
+                                        kind="stop", reset=True))
+            self.estopped = False
+            self.paused = False
+            self._abort_all("reset")
+            robot = self.obs.robot.msg if self.obs.robot is not None else None
+            self.memory["has_obj"] = bool(robot is not None and robot.gripper_holding)
+        elif a == "set_method" and c.method is not None and c.method != self.method:
+            self.method = c.method
+            if not self.memory["has_obj"]:
+                self.discard_goal(f"method changed to {c.method}")
+                self.discard_goals(f"method changed to {c.method}")
+
+    def _abort_all(self, why: str) -> None:
+        if self.trial is not None:
+            self.finish("aborted")
+        self.discard_goal(why)
+        self.discard_goals(why)
+        self.pending = None
+        self.replies.clear()
+        self.joint_plans.clear()
+        self.motion = None
+        self.gripper = None
+        self.executor.reset()
+
+    def _replies(self, replies: list[PlanReply]) -> None:
+        for r in replies:
+            if self.pending is not None and r.request_id == self.pending.request_id:
+                self.replies[self.pending.purpose] = r
+                self.reply_object[self.pending.purpose] = self.pending.object_position
+                self.pending = None
+                if r.result is None:
+                    self.counts["plan_errors"] += 1
+            else:
+                self.counts["late_replies"] += 1
+        p = self.pending
+        if p is not None and self.now - p.sent_at > p.budget + self.s.plan_reply_slack_s:
+            self.replies[p.purpose] = PlanReply(p.request_id, None, "the planner did not answer")
+            self.counts["lost_replies"] += 1
+            self.pending = None
+
+    def _perceive(self) -> None:
+        obs, s = self.obs, self.s
+        r = obs.robot
+        if r is not None and self.now - r.at <= s.robot_timeout_s:
+            self.robot = r.msg
+            self.q = np.asarray(r.msg.q, dtype=float)
+            self.T_tcp = tcp_pose(self.q)
+        else:
+            self.robot, self.q, self.T_tcp = (r.msg if r is not None else None), None, None
+        holding, observed = [], []
+        for side in SIDES:
+            tr = self._track[side]
+            seen = obs.estimates.get(side)
+            est = seen.msg if seen is not None else None
+            fresh = (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status == "ok"
+                     and est.hand_position is not None)
+            if fresh:
+                pos = np.asarray(est.hand_position, dtype=float)
+                tr["motion"] = float(np.linalg.norm(pos - tr["pos"])) if tr["pos"] is not None and tr["streak"] else math.inf
+                tr["pos"], tr["streak"], tr["seen"] = pos, tr["streak"] + 1, est
+                observed.append(side)
+                if est.hand_has_obj and est.hand_pose is not None:
+                    holding.append(side)
+            else:
+                tr["streak"], tr["motion"], tr["seen"] = 0, math.inf, None
+        # the hand the predicates are about: a holding hand over the table before one that is
+        # not (a hand resting at the side may be misread as holding), then any holding hand,
+        # then any hand seen; among equals the one already chosen, then the right
+        lo, hi = np.asarray(s.table_min), np.asarray(s.table_max)
+        over = [side for side in holding if np.all(self._track[side]["pos"] >= lo) and np.all(self._track[side]["pos"] <= hi)]
+        pool = over or holding or observed
+        if self.target not in pool:
+            self.target = pool[0] if pool else self.target
+        self.estimate = self._track[self.target]["seen"] if self.target in observed else None
+        has = self.estimate is not None and self.target in holding
+        self.T_object = scene.object_pose(self.estimate) if has else None
+        if has:
+            self.last_holding_hand = self.now
+
+    def _hands(self) -> list[np.ndarray]:
+        """Every hand position perception vouches for now: fresh estimates and body joints."""
+        out = [tr["pos"] for tr in self._track.values() if tr["seen"] is not None]
+        b, cam = self.obs.body, self.obs.camera
+        if b is not None and cam is not None and self.now - b.at <= self.s.perception_timeout_s:
+            T = pose_matrix(cam.base_from_camera)
+            for body in b.msg.bodies:
+                for side in SIDES:
+                    j = HAND_JOINTS[side][1]
+                    if int(body.confidence[j]) > 0:
+                        out.append(T[:3, :3] @ np.asarray(body.positions[j], dtype=float) + T[:3, 3])
+        return out
+
+    # == memory upkeep and predicates ============================================================
+
+    def _moved(self, reference: np.ndarray) -> float:
+        if self.T_object is None:
+            return math.inf
+        return float(np.linalg.norm(self.T_object[:3, 3] - reference))
+
+    def _upkeep(self) -> None:
+        tol = self.s.goal_tolerance_m
+        if self.goals is not None and self.T_object is not None and self._moved(self.goals.object_position) > tol:
+            self.discard_goals("the block moved")
+        g = self.goal
+        if g is not None and not g.spoiled and not g.grasped:
+            if self.T_object is not None and self._moved(g.object_position) > tol:
+                g.spoiled = "the block moved"
+            elif self.robot is not None and self.motion is not None and self.motion.purpose == "follow" and \
+                    self.motion.trajectory_id == g.trajectory.trajectory_id and self._motion_stopped_short():
+                g.spoiled = "its trajectory was stopped"
+            elif self.q is not None and not g.reached and (self.motion is None or self.motion.trajectory_id != g.trajectory.trajectory_id) \
+                    and not self.at_start(g.trajectory):
+                g.spoiled = "the robot left its start"
+            elif g.reached and self.T_tcp is not None and not self.in_approach_region(g):
+                g.spoiled = "reached the standoff but not inside the approach region"
+        if self.memory["has_obj"] and self.robot is not None and not self.robot.gripper_holding \
+                and self.robot.gripper_width > self.s.fully_closed_m and not self.robot.gripper_moving \
+                and self.executor.current is not None and self.executor.current.name not in ("drop object", "open gripper"):
+            self.memory["has_obj"] = False  # the block left the gripper before the drop
+            if self.trial is not None:
+                self.finish("object_drop")
+
+    def _motion_stopped_short(self) -> bool:
+        r, m = self.robot, self.motion
+        return m.acked and r.trajectory_id == m.trajectory_id and r.mode != "executing" and r.trajectory_progress < 1.0 - 1e-6
+
+    def predicates(self) -> dict[str, bool]:
+        """The logical state of this tick (the paper's predicates, plus robot_ok)."""
+        s, tr = self.s, self._track.get(self.target) if self.target else None
+        est = self.estimate
+        pos = tr["pos"] if (tr is not None and est is not None) else None
+        stable = est is not None and tr["streak"] >= s.stable_ticks and tr["motion"] < s.stable_motion_m
+        over = pos is not None and bool(np.all(pos >= np.asarray(s.table_min)) and np.all(pos <= np.asarray(s.table_max)))
+        close = False
+        if self.T_tcp is not None:
+            p = self.T_tcp[:3, 3]
+            close = any(np.linalg.norm(h - p) < s.too_close_m for h in self._hands())
+        g = self.goal
+        r = self.robot
+        valid = (g is not None and not g.spoiled and g.trajectory is not None and self._moved(g.object_position) <= s.goal_tolerance_m)
+        region = g is not None and self.T_tcp is not None and self.in_approach_region(g)
+        return {
+            "stable": bool(stable),
+            "hand_over_table": bool(over),
+            "hand_has_obj": bool(self.T_object is not None),
+            "too_close_to_hand": bool(close),
+            "in_approach_region": bool(region),
+            "has_goal": bool(self.memory["has_goal"] and g is not None),
+            "is_goal_valid": bool(valid),
+            "has_feasible_goals": bool(self.memory["has_feasible_goals"] and self.goals is not None),
+            "has_obj": bool(self.memory["has_obj"]),
+            "gripper_fully_closed": bool(r is not None and r.gripper_width <= s.fully_closed_m and not r.gripper_moving),
+            "at_drop_position": bool(self.q is not None and self.drop_q is not None
+                                     and np.abs(self.q - self.drop_q).max() <= s.joint_tolerance_rad),
+            "robot_ok": self.robot is not None and self.q is not None,
+        }
+
+    def in_approach_region(self, g: Goal) -> bool:
+        """The TCP inside the approach cone: apex at the grasp, axis back through the standoff,
+        ``approach_cone_deg`` half angle (plus ``approach_slack_m``), gripper pointing within
+        ``approach_angle_deg`` of the approach.
+
+        Why it reaches past the standoff (``approach_reach_m``, 30 cm against the planner's 10 cm
+        standoff): the standoff itself lies within 20 cm of the hand, so a cone that ended there
+        would have the last centimetres of every path to it count as "too close to the hand
+        outside the approach region" and Avoid human would fire on every approach. Lined up on
+        the approach (inside this longer cone) the robot is approaching, not colliding; a hand
+        that moves at the robot moves the block, which invalidates the goal, and then the
+        robot is no longer in any approach region."""
+        s = self.s
+        a, b = g.T_standoff[:3, 3], g.T_grasp[:3, 3]
+        axis = b - a
+        length = float(np.linalg.norm(axis))
+        if length < 1e-6:
+            return False
+        u = axis / length
+        d = self.T_tcp[:3, 3] - b  # from the apex
+        back = -float(d @ u)  # distance back from the grasp along the axis
+        if not -s.approach_slack_m <= back <= max(s.approach_reach_m, length) + s.approach_slack_m:
+            return False
+        radial = float(np.linalg.norm(d + back * u))
+        if radial > max(0.0, back) * math.tan(math.radians(s.approach_cone_deg)) + s.approach_slack_m:
+            return False
+        return float(self.T_tcp[:3, 2] @ u) >= math.cos(math.radians(s.approach_angle_deg))
+
+    # == trials ==================================================================================
+
+    def _trial_upkeep(self) -> None:
+        s = self.s
+        if self.trial is None:
+            if self.running and not self.estopped and self.state["hand_has_obj"]:
+                self._trials += 1
+                self.counts["trials"] += 1
+                self.trial = Trial(f"trial-{self._trials}", self.method, self.now)
+                self.trial.note(self.now, f"{self.target} hand holding, {self.estimate.label}")
+            return
+        t = self.trial
+        t.ticks += 1
+        if self.state["stable"] and self.state["hand_over_table"] and self.state["hand_has_obj"]:
+            self.last_presented = self.now
+        self._contacts(t)
+        if self.now - t.started > s.trial_timeout_s:
+            self.finish("timeout")
+        elif not self.memory["has_obj"] and self.now - self.last_holding_hand > s.hand_gone_s:
+            self.finish("aborted")
+
+    def _contacts(self, t: Trial) -> None:
+        """Gripper-hand contact from the truth: the gripper's collision model (hand and fingers at
+        the measured width) touching a ``contact_radius_m`` sphere at the true palm centre. The
+        truth has no hand shape, so this is a lower bound: only touches near the palm count."""
+        tr = self.obs.truth
+        if tr is None or self.now - tr.at > TRUTH_TIMEOUT_S or self.T_tcp is None or self.robot is None:
+            return
+        truth: Truth = tr.msg
+        touching = False
+        p = self.T_tcp[:3, 3]
+        for hand in truth.hands:
+            c = np.asarray(hand.hand_position, dtype=float)
+            if np.linalg.norm(c - p) > CONTACT_RANGE_M:
+                continue
+            width = float(min(max(self.robot.gripper_width, 0.0), GRIPPER_WIDTH_MAX))
+            if gripper_min_distance(self.T_tcp, width, [], [(c, self.s.contact_radius_m)]) <= 0.0:
+                touching = True
+        t.contact(self.now, touching)
+
+    def trial_event(self, what: str) -> None:
+        t = self.trial
+        if t is None:
+            return
+        if what == "follow_started":
+            t.follow_started(self.now)
+        elif what == "follow_reached":
+            t.follow_reached(self.now)
+        elif what == "grasp_started":
+            t.grasp_started(self.now)
+        elif what == "grasp_held":
+            t.grasp_held(self.now)
+        elif what == "backoff":
+            t.backoffs += 1
+            t.note(self.now, "back-off")
+        elif what == "plan_requested":
+            t.plan_requests += 1
+
+    def finish(self, outcome: str) -> None:
+        """End the trial with ``outcome`` and emit its TrialRecord."""
+        t = self.trial
+        if t is None:
+            return
+        method = self.goal.method if self.goal is not None else self.method
+        obj = self.robot.object_position if self.robot is not None and t.grasp_successes else None
+        rec = t.record(self.now, outcome, self._stamp(), self.cell, method, self.scenario, obj)
+        self.records.append(rec)
+        self._out.append(rec)
+        self.trial = None
+
+    # == actions for the policies ================================================================
+
+    def _stamp(self) -> int:
+        return max(0, int(self.now * 1e9))
+
+    def _id(self, prefix: str) -> str:
+        self._ids += 1
+        return f"{prefix}-{self._ids}"
+
+    def _send(self, cmd: RobotCommand) -> None:
+        self.counts["commands"] += 1
+        g = self.goal
+        if g is not None and not g.reached and not g.spoiled and self.motion is not None \
+                and self.motion.trajectory_id == g.trajectory.trajectory_id and cmd.kind != "gripper":
+            g.spoiled = "interrupted"
+        self._out.append(cmd)
+
+    def still(self) -> bool:
+        r = self.robot
+        return r is not None and r.mode == "idle" and max(abs(v) for v in r.dq) < self.s.still_rad_s
+
+    def halt(self, keep: tuple[str, ...] = (), force: bool = False) -> bool:
+        """Stop the arm unless the motion under way is one of ``keep``; True once it is still."""
+        r = self.robot
+        if r is None:
+            return False
+        if self.motion is not None and self.motion.purpose in keep and self.motion_active(self.motion.purpose):
+            return True
+        moving = r.mode in ("executing",) or (r.mode != "stopping" and max(abs(v) for v in r.dq) >= self.s.still_rad_s)
+        if (moving or force) and (force or self.now - self._stop_sent_at >= STOP_RESEND_S):
+            self._send(RobotCommand(stamp_ns=self._stamp(), cell=self.cell, command_id=self._id("stop"), kind="stop"))
+            self._stop_sent_at = self.now
+            self.motion = None
+            return False
+        return self.still()
+
+    def motion_active(self, purpose: str) -> bool:
+        """A trajectory for ``purpose`` was sent and the robot has not finished or refused it."""
+        m, r = self.motion, self.robot
+        if m is None or m.purpose != purpose or r is None:
+            return False
+        if r.rejected_command_id == m.command_id:
+            return False
+        if not m.acked:
+            return self.now - m.sent_at <= ACK_TIMEOUT_S
+        return r.trajectory_id == m.trajectory_id and r.mode == "executing"
+
+    def at_start(self, traj: Trajectory | None) -> bool:
+        if traj is None or self.q is None or not len(traj.times):
+            return False
+        return float(np.abs(np.asarray(traj.positions[0]) - self.q).max()) <= self.s.start_tolerance_rad
+
+    def at_home(self) -> bool:
+        return self.q is not None and float(np.abs(self.q - Q_HOME).max()) <= self.s.joint_tolerance_rad
+
+    def perception_fresh(self) -> bool:
+        """Some estimate arrived recently (the classifier is alive, even if it sees no hand)."""
+        return any(self.now - seen.at <= self.s.perception_timeout_s for seen in self.obs.estimates.values())
+
+    def move(self, traj: Trajectory, purpose: str) -> Status:
+        """Run ``traj``: send it once (after stopping the arm if needed), then report progress."""
+        m, r = self.motion, self.robot
+        if m is not None and m.trajectory_id == traj.trajectory_id and m.purpose == purpose:
+            if r.rejected_command_id == m.command_id:
+                self.note = f"robot refused {purpose}: {r.rejected_reason}"
+                return Status.FAILED
+            if not m.acked and (r.last_command_id == m.command_id or r.trajectory_id == m.trajectory_id):
+                m.acked = True
+            if not m.acked:
+                return Status.FAILED if self.now - m.sent_at > ACK_TIMEOUT_S else Status.RUNNING
+            if r.mode == "executing":
+                return Status.RUNNING
+            if r.trajectory_id == m.trajectory_id and r.mode == "idle" and r.trajectory_progress >= 1.0 - 1e-6:
+                return Status.DONE
+            return Status.FAILED
+        if not self.halt():
+            return Status.RUNNING
+        cid = self._id(purpose)
+        self._send(RobotCommand(stamp_ns=self._stamp(), cell=self.cell, command_id=cid, kind="trajectory", trajectory=traj))
+        self.motion = Motion(cid, traj.trajectory_id, purpose, self.now)
+        if purpose == "follow":
+            self.trial_event("follow_started")
+        return Status.RUNNING
+
+    def follow_goal(self) -> Status:
+        """Run the goal's path to its standoff (Follow plan, and Grasp object when the robot
+        entered the approach region before the end of the path)."""
+        g = self.goal
+        if g.reached:
+            return Status.DONE
+        status = self.move(g.trajectory, "follow")
+        if status is Status.DONE:
+            g.reached = True
+            self.trial_event("follow_reached")
+        elif status is Status.FAILED:
+            g.spoiled = "its trajectory was refused or stopped"
+        return status
+
+    def grip(self, width: float) -> Status:
+        """Set the gripper to ``width``; DONE once it stopped there (or on an object)."""
+        r, g = self.robot, self.gripper
+        if g is None or abs(g.width - width) > 1e-6 or (not g.acked and self.now - g.sent_at > ACK_TIMEOUT_S):
+            cid = self._id("gripper")
+            self._send(RobotCommand(stamp_ns=self._stamp(), cell=self.cell, command_id=cid, kind="gripper",
+                                    gripper_width=width, gripper_speed=self.s.gripper_speed_m_s))
+            self.gripper = GripCommand(cid, width, self.now)
+            return Status.RUNNING
+        if not g.acked:
+            if r.last_command_id != g.command_id:
+                return Status.RUNNING
+            g.acked = True
+        if r.gripper_moving:
+            return Status.RUNNING
+        if abs(r.gripper_width - width) <= 1e-3 or (width < r.gripper_width and r.gripper_holding):
+            return Status.DONE
+        self.gripper = None  # stopped short of its target without an object: ask again
+        return Status.RUNNING
+
+    def open_if_empty(self) -> None:
+        r = self.robot
+        if r is not None and not r.gripper_holding and r.gripper_width < self.s.open_m and not self.memory["has_obj"]:
+            self.grip(GRIPPER_WIDTH_MAX)
+
+    # -- planning -------------------------------------------------------------------------------
+
+    def plan_pending(self, purpose: str) -> bool:
+        return self.pending is not None and self.pending.purpose == purpose
+
+    def take_reply(self, purpose: str) -> PlanReply | None:
+        return self.replies.pop(purpose, None)
+
+    def _request(self, purpose: str, budget: float, object_position: np.ndarray | None = None, **fields) -> None:
+        rid = self._id(f"plan-{purpose}")
+        req = PlanRequest(stamp_ns=self._stamp(), cell=self.cell, request_id=rid, q_start=tuple(float(v) for v in self.q),
+                          time_budget_s=budget, camera_position=scene.camera_position(self.obs.camera), **fields)
+        self.pending = Pending(rid, purpose, self.now, budget, object_position)
+        self.replies.pop(purpose, None)
+        self.counts["plan_requests"] += 1
+        self._out.append(req)
+
+    def _body(self) -> BodyFrame | None:
+        b = self.obs.body
+        return b.msg if b is not None and self.now - b.at <= self.s.perception_timeout_s else None
+
+    def request_grasp_plan(self) -> None:
+        """A grasp request for the target hand's block, by the current method."""
+        est, T_obj = self.estimate, self.T_object
+        if est is None or T_obj is None or self.q is None:
+            return
+        obstacles = scene.obstacles(self.s, self._body(), self.obs.camera, T_obj)
+        self._request("grasp", self.s.plan_budget_s, T_obj[:3, 3].copy(), kind="grasp", method=self.method,
+                      label=est.label, side=est.side, object_pose=matrix_pose(T_obj), hand_pose=est.hand_pose,
+                      obstacles=obstacles)
+        self.trial_event("plan_requested")
+
+    def receive_goals(self, reply: PlanReply, tries: int) -> bool:
+        """Keep a grasp reply's feasible goals; False (and a retry later) when there are none."""
+        res = reply.result
+        feasible = res is not None and any(c.outcome in FEASIBLE for c in res.candidates)
+        if not feasible:
+            self.plan_failed_at = self.now
+            self.discard_goals(reply.error or (res.error if res is not None else "no reply"))
+            self.note = f"no feasible goal: {reply.error or (res.error if res is not None else '')}"[:200]
+            return False
+        where = self.reply_object.get("grasp")
+        if where is None:
+            return False
+        self.goals = GoalSet(res, where, self.method, tries)
+        self.memory["has_feasible_goals"] = True
+        return True
+
+    def adopt(self, goals: GoalSet) -> None:
+        res = goals.result
+        cand = next(c for c in res.candidates if c.index == res.chosen)
+        self.goal = Goal(cand, res.trajectory, res.approach, goals.object_position.copy(),
+                         pose_matrix(cand.standoff_pose), pose_matrix(cand.grasp_pose), goals.method)
+        goals.used = True
+        self.memory["has_goal"] = True
+
+    def discard_goal(self, why: str) -> None:
+        self.goal = None
+        self.memory["has_goal"] = False
+
+    def discard_goals(self, why: str) -> None:
+        self.goals = None
+        self.memory["has_feasible_goals"] = False
+
+    def go_joint(self, q_goal, purpose: str) -> Status:
+        """Plan to a joint goal (``None``: the planner's drop configuration, kind drop) and go."""
+        plan = self.joint_plans.get(purpose)
+        if plan is not None:
+            if self.motion_active(purpose) or (self.motion is not None and self.motion.trajectory_id == plan.trajectory_id) \
+                    or self.at_start(plan):
+                status = self.move(plan, purpose)
+                if status is not Status.RUNNING:
+                    self.joint_plans.pop(purpose, None)
+                    if status is Status.FAILED:
+                        self._joint_failed_at[purpose] = self.now
+                return status
+            self.joint_plans.pop(purpose, None)  # the robot moved since: plan again
+        reply = self.take_reply(purpose)
+        if reply is not None:
+            res = reply.result
+            if res is not None and res.ok and res.trajectory is not None:
+                self.joint_plans[purpose] = res.trajectory
+                if purpose == "drop":
+                    self.drop_q = np.asarray(res.trajectory.positions[-1], dtype=float).copy()
+                self.joint_people[purpose] = True
+                return self.go_joint(q_goal, purpose)
+            error = reply.error or (res.error if res is not None else "") or ""
+            self.note = f"no {purpose} plan: {error}"[:200]
+            self._joint_failed_at[purpose] = self.now
+            if "start configuration in collision" in error:
+                self.joint_people[purpose] = False  # touching a hand already: retreat without it, once
+            return Status.RUNNING
+        if self.plan_pending(purpose):
+            return Status.RUNNING
+        if self.now - self._joint_failed_at.get(purpose, -math.inf) < self.s.plan_retry_s or self.q is None:
+            return Status.RUNNING
+        if not self.halt(keep=(purpose,)):
+            return Status.RUNNING
+        people = self.joint_people.get(purpose, True)
+        obstacles = scene.obstacles(self.s, self._body(), self.obs.camera, None, people=people)
+        if q_goal is None:
+            self._request(purpose, self.s.drop_budget_s, kind="drop", obstacles=obstacles)
+        else:
+            self._request(purpose, self.s.drop_budget_s, kind="joint", q_goal=tuple(float(v) for v in q_goal),
+                          obstacles=obstacles)
+        self.joint_people[purpose] = True
+        return Status.RUNNING

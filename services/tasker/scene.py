@@ -1,0 +1,122 @@
+"""What the tasker tells the planner about the world: the block's pose and the obstacles.
+
+The block's pose is never measured at run time (the paper's point: under the fingers a pose
+estimator fails). So the tasker puts it where the classified grasp puts it: the class's nominal
+block centre (shared.taxonomy ``CanonicalFrame.nominal_center``, mirrored for the left hand) in
+the tracked wrist frame, with the block's axes along the wrist's. That is also where the
+classifier's ``grasp_pose`` was computed for, so the estimate and the plan agree.
+
+Obstacles (panda_link0), from the body tracker's latest frame and the camera's pose:
+
+- ``table``: the table top is z = 0; a 5 cm slab under it from behind the robot to beyond the
+  person.
+- ``block``: a cube of ``block_size_m`` at the block pose (the planner lets the open fingers
+  around it at the grasp).
+- per tracked body: each hand as a capsule wrist -> hand tip and a thinner one wrist -> thumb,
+  forearm elbow -> ``forearm_short_m`` before the wrist (a forearm tapers to the wrist, and a
+  thick capsule ending in a ball at the wrist would swallow the finger of an on-open-palm grasp
+  that reaches over it, which the canonical grasp is designed to do), upper arm shoulder ->
+  elbow, torso pelvis -> neck, head a sphere.
+  Radii from TaskerSettings (the planner adds its padding to all). A part whose joints the
+  tracker reports with confidence 0 is left out (a guessed joint would put a wall anywhere).
+- ``camera``: a 10 x 10 x 5 cm box at the camera, whose position also goes in
+  ``camera_position`` for the planner's line-of-sight test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.body import HAND_JOINTS, Joint
+from shared.geometry import matrix_pose, pose_matrix
+from shared.messages import (
+    BodyFrame,
+    Box,
+    CameraInfo,
+    Capsule,
+    GraspEstimate,
+    Obstacle,
+    Sphere,
+)
+from shared.settings import TaskerSettings
+from shared.taxonomy import CANONICAL_FRAMES, HOLDING_CLASSES, _mirror
+
+TABLE_CENTER = (0.45, 0.0, -0.025)
+TABLE_SIZE = (1.9, 1.6, 0.05)
+"""x from -0.5 (behind the base) to 1.4 m (under the person), 1.6 m wide, top at z = 0."""
+CAMERA_BOX = (0.10, 0.10, 0.05)
+DEFAULT_CLASS = "on-open-palm"
+"""Whose nominal block centre to use when the label is not a holding class (simple method)."""
+
+
+def object_pose(estimate: GraspEstimate) -> np.ndarray | None:
+    """The block pose (4x4, panda_link0) this estimate implies, or None without a wrist pose."""
+    if estimate.hand_pose is None:
+        return None
+    T_wrist = pose_matrix(estimate.hand_pose)
+    label = estimate.label if estimate.label in HOLDING_CLASSES else DEFAULT_CLASS
+    T = T_wrist.copy()
+    T[:3, 3] = T_wrist[:3, 3] + T_wrist[:3, :3] @ _mirror(CANONICAL_FRAMES[label].nominal_center, estimate.side)
+    return T
+
+
+def camera_position(camera: CameraInfo | None) -> tuple[float, float, float] | None:
+    if camera is None:
+        return None
+    return tuple(float(v) for v in camera.base_from_camera.position)
+
+
+def _capsule(name: str, a, b, r: float) -> Capsule | None:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return None
+    return Capsule(name=name, a=tuple(float(v) for v in a), b=tuple(float(v) for v in b), radius=r)
+
+
+def body_obstacles(body: BodyFrame, camera: CameraInfo, s: TaskerSettings, people: bool = True) -> list[Obstacle]:
+    """Capsules and spheres of every tracked body, in panda_link0. ``people=False`` keeps only
+    the torso and head (a retreat from a hand the gripper is already touching)."""
+    T = pose_matrix(camera.base_from_camera)
+    out: list[Obstacle] = []
+    for b in body.bodies:
+        P = np.asarray(b.positions, dtype=float) @ T[:3, :3].T + T[:3, 3]
+        seen = np.asarray(b.confidence) > 0
+
+        def part(name, i, j, r, short=0.0, P=P, seen=seen):
+            if seen[i] and seen[j]:
+                a, b = P[i], P[j]
+                n = float(np.linalg.norm(b - a))
+                if short > 0 and n > 2 * short:
+                    b = b - (b - a) * (short / n)
+                cap = _capsule(name, a, b, r)
+                if cap is not None:
+                    out.append(cap)
+
+        if people:
+            for side, (wrist, _, tip, thumb) in HAND_JOINTS.items():
+                up = side.upper()
+                part(f"hand_{side}", wrist, tip, s.hand_radius_m)
+                part(f"thumb_{side}", wrist, thumb, s.thumb_radius_m)
+                part(f"forearm_{side}", Joint[f"ELBOW_{up}"], wrist, s.forearm_radius_m, s.forearm_short_m)
+                part(f"upper_arm_{side}", Joint[f"SHOULDER_{up}"], Joint[f"ELBOW_{up}"], s.upper_arm_radius_m)
+        part("torso", Joint.PELVIS, Joint.NECK, s.torso_radius_m)
+        if seen[Joint.HEAD] and np.isfinite(P[Joint.HEAD]).all():
+            out.append(Sphere(name="head", center=tuple(float(v) for v in P[Joint.HEAD]), radius=s.head_radius_m))
+    return out
+
+
+def obstacles(s: TaskerSettings, body: BodyFrame | None, camera: CameraInfo | None, T_object: np.ndarray | None,
+              people: bool = True) -> list[Obstacle]:
+    """The scene of one plan request (see the module docstring)."""
+    T_table = np.eye(4)
+    T_table[:3, 3] = TABLE_CENTER
+    out: list[Obstacle] = [Box(name="table", pose=matrix_pose(T_table), size=TABLE_SIZE)]
+    if T_object is not None:
+        out.append(Box(name="block", pose=matrix_pose(T_object), size=(s.block_size_m,) * 3))
+    if camera is not None:
+        T_cam = np.eye(4)
+        T_cam[:3, 3] = camera.base_from_camera.position
+        out.append(Box(name="camera", pose=matrix_pose(T_cam), size=CAMERA_BOX))
+        if body is not None:
+            out += body_obstacles(body, camera, s, people)
+    return out

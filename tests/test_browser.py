@@ -1,0 +1,131 @@
+"""The page in a real browser: Debian's Chromium through Playwright, against a running system
+(every service through the launcher, the bundled recording on a loop). It must see the live
+status change, show the grasp and the services, press pause and see the operator stop, and it
+saves the screenshot shown in the README (docs/panel.png)."""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.launcher import Launcher
+from shared.bus import wait_for
+from shared.settings import LauncherSettings, Settings
+from shared.topics import SERVICES
+
+CHROMIUM = "/usr/bin/chromium"
+ROOT = Path(__file__).resolve().parents[1]
+FEED = ROOT / "data" / "hold-pinch-side.mcap"
+SHOT = ROOT / "docs" / "panel.png"
+TOKEN = "browser-token"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync"]
+
+
+def _free_range(n: int) -> int:
+    for _ in range(200):
+        base = random.randint(20000, 60000)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket()
+                s.bind(("127.0.0.1", base + i))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+@pytest.fixture
+def running_system(cell, monkeypatch):
+    http_port = _free_range(1)
+    for k, v in {"HANDOVER_REPLAY__FILE": str(FEED), "HANDOVER_REPLAY__LOOP": "true", "HANDOVER_REPLAY__START_DELAY_S": "1.0",
+                 "HANDOVER_PANEL__TOKEN": TOKEN, "HANDOVER_PANEL__PORT": str(http_port), "HANDOVER_TELEMETRY__SINK": "off"}.items():
+        monkeypatch.setenv(k, v)
+    launcher = Launcher(Settings(cell=cell, launcher=LauncherSettings(base_port=_free_range(len(SERVICES)))))
+    stop = threading.Event()
+    runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
+    runner.start()
+    base = f"http://127.0.0.1:{http_port}"
+
+    def ready() -> bool:
+        try:
+            return httpx.get(base + "/readyz", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    try:
+        assert wait_for(ready, 90, 0.3), "the system never became ready"
+        yield base
+    finally:
+        stop.set()
+        runner.join(timeout=20)
+
+
+def test_page_shows_the_live_system_and_pause_stops_the_operator(running_system):
+    from playwright.sync_api import expect, sync_playwright
+
+    assert shutil.which(CHROMIUM), f"{CHROMIUM} is missing: `make system-deps` installs Debian's chromium"
+    base = running_system
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        try:
+            page = browser.new_page(viewport={"width": 1440, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{base}/#token={TOKEN}")
+            expect(page.locator("#live")).to_have_text("live", timeout=15_000)
+
+            # live: the version moves and the feed's frame moves, without a reload
+            page.wait_for_function("document.body.dataset.version !== undefined", timeout=10_000)
+            v0 = int(page.evaluate("document.body.dataset.version"))
+            feed0 = page.locator("#feed").inner_text()
+            page.wait_for_function(f"Number(document.body.dataset.version) > {v0 + 5}", timeout=10_000)
+            page.wait_for_function(f"document.getElementById('feed').innerText !== {feed0!r}", timeout=10_000)
+            expect(page.locator("#feed")).to_contain_text("feed: playing", timeout=15_000)
+
+            # health: every service alive
+            for name in SERVICES:
+                expect(page.locator(f'#services tr[data-service="{name}"] td').nth(1)).to_have_text("yes", timeout=20_000)
+            # the grasp: a class and seven bars, the top one the recorded pinch-side
+            expect(page.locator("#probs .bar")).to_have_count(7, timeout=15_000)
+            expect(page.locator("#grasp-class")).to_have_text("pinch-side", timeout=15_000)
+            # the executive and the robot are shown
+            expect(page.locator("#operator")).not_to_have_text("no tasker", timeout=15_000)
+            expect(page.locator("#robot-mode")).not_to_have_text("no robot", timeout=15_000)
+            expect(page.locator("#table tbody tr")).to_have_count(3)
+            expect(page.locator("#timeline div").first).to_be_visible(timeout=10_000)
+            time.sleep(1.0)  # a few more timeline entries and bars for the picture
+            SHOT.parent.mkdir(exist_ok=True)
+            page.screenshot(path=str(SHOT), full_page=True)
+
+            # pause: the request is accepted and the executive's operator stops
+            page.locator('button[data-action="pause"]').click()
+            expect(page.locator("#control-result")).to_contain_text("pause: sent", timeout=5_000)
+            expect(page.locator("#operator")).to_contain_text("paused", timeout=5_000)
+            status = httpx.get(base + "/api/status").json()
+            assert status["tasker"]["paused"] is True and status["tasker"]["operator"] == "paused"
+            page.locator('button[data-action="resume"]').click()
+            expect(page.locator("#operator")).not_to_contain_text("paused", timeout=5_000)
+
+            # without the token the page is refused, and says so
+            page.locator("#token").fill("wrong")
+            page.locator('button[data-action="stop"]').click()
+            expect(page.locator("#control-result")).to_contain_text("refused (401)", timeout=5_000)
+            assert errors == [], errors
+        finally:
+            browser.close()
+    assert SHOT.stat().st_size > 20_000
+    assert os.path.getmtime(SHOT) > time.time() - 300

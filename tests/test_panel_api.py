@@ -1,0 +1,268 @@
+"""The panel's HTTP API in-process (httpx through Starlette's TestClient) over a real loopback
+bus: auth refusals, bad bodies, every endpoint's response against the OpenAPI document, and
+what reaches the bus."""
+
+from __future__ import annotations
+
+import time
+
+import jsonschema
+import pytest
+from fastapi.testclient import TestClient
+
+from services.panel.app import BusOutbox, PanelStore, aggregate, create_app
+from shared import topics
+from shared.bus import Bus, wait_for
+from shared.health import HealthMonitor
+from shared.messages import GraspEstimate, Pose, RobotState, ServiceStatus, TaskerState, TrialRecord
+from shared.settings import PanelSettings
+from shared.taxonomy import GRASP_CLASSES
+from tests.conftest import free_port, loopback_settings
+
+TOKEN = "s3cret-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture
+def panel(cell):
+    """The app over a real bus session, plus a probe session that hears what it publishes."""
+    port = free_port()
+    settings = loopback_settings(listen=port, cell=cell, panel=PanelSettings(required=["robot_sim"]))
+    bus = Bus(settings, "panel")
+    probe = Bus(loopback_settings(connect=[port], cell=cell), "robot_sim")
+    heard = {"control": [], "command": []}
+    probe.subscribe(topics.CONTROL, heard["control"].append)
+    probe.subscribe(topics.ROBOT_COMMAND, heard["command"].append)
+    health = HealthMonitor(bus)
+    store = PanelStore(settings, health)
+    bus.declare_alive()
+    app = create_app(store, BusOutbox(bus, health), TOKEN)
+    with TestClient(app) as client:
+        yield client, store, probe, heard, app
+    probe.close()
+    bus.close()
+
+
+def check(app, path: str, method: str, response, status: int | None = None):
+    """The response matches what the OpenAPI document says of this path, method and status."""
+    doc = app.openapi()
+    status = status or response.status_code
+    spec = doc["paths"][path][method]["responses"][str(status)]
+    schema = spec["content"]["application/json"]["schema"]
+    jsonschema.validate(response.json(), {**schema, "components": doc["components"]},
+                        cls=jsonschema.Draft202012Validator)
+
+
+def test_healthz_and_readiness(panel):
+    client, store, probe, _, app = panel
+    r = client.get("/healthz")
+    assert r.status_code == 200 and r.json() == {"ok": True}
+    check(app, "/healthz", "get", r)
+    assert wait_for(lambda: client.get("/readyz").json()["bus"], 5), "the panel never saw its own token"
+    r = client.get("/readyz")
+    assert r.status_code == 503, r.json()
+    assert r.json()["missing"] == ["robot_sim"]
+    check(app, "/readyz", "get", r)
+    probe.declare_alive()
+    assert wait_for(lambda: client.get("/readyz").status_code == 200, 5)
+    check(app, "/readyz", "get", client.get("/readyz"))
+
+
+def test_mutating_endpoints_refuse_without_the_token(panel):
+    client, _, _, heard, app = panel
+    for headers in ({}, {"Authorization": "Bearer nope"}, {"Authorization": f"Basic {TOKEN}"}, {"Authorization": "Bearer "}):
+        r = client.post("/api/control", json={"action": "estop"}, headers=headers)
+        assert r.status_code == 401, (headers, r.text)
+        assert r.headers["www-authenticate"] == "Bearer"
+        assert r.json()["detail"]
+        check(app, "/api/control", "post", r)
+        r = client.put("/api/config", json={}, headers=headers)
+        assert r.status_code == 401
+    # the token is checked before the body: garbage without a token is a 401 too
+    assert client.post("/api/control", content=b"{not json", headers={"Content-Type": "application/json"}).status_code == 401
+    time.sleep(0.3)
+    assert heard["control"] == [] and heard["command"] == []
+
+
+@pytest.mark.parametrize(
+    "body, words",
+    [
+        ({"action": "fly"}, ["action", "start"]),
+        ({"action": "set_method"}, ["method", "missing"]),
+        ({"action": "start", "method": "magic"}, ["method", "ours"]),
+        ({"action": "pause", "extra": 1}, ["extra", "not permitted"]),
+        ({}, ["action", "discriminator"]),
+    ],
+)
+def test_bad_control_bodies_are_422_with_a_reason(panel, body, words):
+    client, _, _, heard, app = panel
+    r = client.post("/api/control", json=body, headers=AUTH)
+    assert r.status_code == 422
+    text = r.text
+    assert all(w in text for w in words), text
+    check(app, "/api/control", "post", r)
+    assert heard["control"] == []
+
+
+def test_malformed_json_is_422(panel):
+    client, *_ = panel
+    r = client.post("/api/control", content=b"{not json", headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 422 and "json" in r.text.lower()
+
+
+def test_controls_reach_the_bus_and_estop_goes_straight_to_the_robot(panel):
+    client, _, _, heard, app = panel
+    for action in ("start", "pause", "resume", "stop"):
+        r = client.post("/api/control", json={"action": action}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        check(app, "/api/control", "post", r)
+        assert r.json()["robot_command"] is None
+    r = client.post("/api/control", json={"action": "set_method", "method": "handpose"}, headers=AUTH)
+    assert r.status_code == 200
+    assert wait_for(lambda: len(heard["control"]) == 5, 5)
+    assert [c.action for c in heard["control"]] == ["start", "pause", "resume", "stop", "set_method"]
+    assert heard["control"][-1].method == "handpose"
+    assert heard["command"] == []
+
+    r = client.post("/api/control", json={"action": "estop"}, headers=AUTH)
+    assert r.status_code == 200
+    check(app, "/api/control", "post", r)
+    assert wait_for(lambda: len(heard["command"]) == 1 and len(heard["control"]) == 6, 5)
+    cmd = heard["command"][0]
+    assert cmd.kind == "stop" and cmd.estop and not cmd.reset
+    assert cmd.command_id == r.json()["robot_command"]["command_id"]
+    assert heard["control"][-1].action == "estop"
+
+    r = client.post("/api/control", json={"action": "reset"}, headers=AUTH)
+    assert r.status_code == 200
+    assert wait_for(lambda: len(heard["command"]) == 2, 5)
+    assert heard["command"][1].kind == "stop" and heard["command"][1].reset and not heard["command"][1].estop
+
+
+def test_config_get_put(panel):
+    client, store, _, _, app = panel
+    r = client.get("/api/config")
+    assert r.status_code == 200
+    check(app, "/api/config", "get", r)
+    doc = r.json()
+    assert doc["applied"] is False and "does not reach the running services" in doc["note"]
+    section = next(iter(doc["values"]))
+    fields = doc["values"][section]
+    name = next(k for k, v in fields.items() if isinstance(v, float))
+    other = next(k for k in fields if k != name)
+
+    r = client.put("/api/config", json={section: {name: fields[name] * 0.5}}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    check(app, "/api/config", "put", r)
+    assert r.json()["values"][section][name] == pytest.approx(fields[name] * 0.5)
+    assert r.json()["values"][section][other] == fields[other], "a field left out changed"
+    assert client.get("/api/config").json()["values"][section][name] == pytest.approx(fields[name] * 0.5)
+
+    for bad, word in (({section: {name: -1e9}}, name), ({section: {"no_such_knob": 1}}, "no_such_knob"),
+                      ({"no_such_section": {}}, "no_such_section"), ({section: {name: "fast"}}, name)):
+        r = client.put("/api/config", json=bad, headers=AUTH)
+        assert r.status_code == 422, (bad, r.text)
+        assert word in r.text
+    assert client.get("/api/config").json()["values"][section][name] == pytest.approx(fields[name] * 0.5)
+
+
+def _estimate(stamp, label="pinch-side", side="right"):
+    p = [0.01] * len(GRASP_CLASSES)
+    p[GRASP_CLASSES.index(label)] = 1 - 0.01 * (len(p) - 1)
+    return GraspEstimate(stamp_ns=stamp, source_stamp_ns=stamp, side=side, status="ok", label=label, probabilities=p,
+                         entropy=0.2, hand_has_obj=True, hand_position=(0.5, 0.0, 0.3), hand_pose=Pose(), n_points=400, latency_ms=5.0)
+
+
+def test_status_holds_what_the_bus_said(panel):
+    client, store, probe, _, app = panel
+    t0 = time.time_ns()
+    store.on_grasp(_estimate(t0))
+    store.on_grasp(GraspEstimate(stamp_ns=t0, source_stamp_ns=t0, side="left", status="no_hand", reason="no body"))
+    for i, op in enumerate(["idle", "idle", "approach", "approach", "grasp", "idle"]):
+        store.on_tasker(TaskerState(stamp_ns=t0 + i * 100_000_000, tick=i, operator=op, trial_id="trial-1",
+                                    logical_state={"has_obj": False, "hand_visible": True}))
+    store.on_robot(RobotState(stamp_ns=t0, q=(0, -0.78, 0, -2.35, 0, 1.57, 0.78), gripper_width=0.08, mode="executing"))
+    probe.publish(topics.STATUS, ServiceStatus(stamp_ns=t0, cell=probe.cell, service="camera_replay", pid=1, uptime_s=1.0,
+                                               state="playing", detail={"frame": 3, "frames": 30}), service="camera_replay")
+    assert wait_for(lambda: client.get("/api/status").json()["feed"]["state"] == "playing", 5)
+    r = client.get("/api/status")
+    check(app, "/api/status", "get", r)
+    s = r.json()
+    assert s["grasp"]["by_side"]["right"]["label"] == "pinch-side"
+    assert s["grasp"]["latest"]["side"] == "left" and s["grasp"]["latest"]["status"] == "no_hand"
+    assert s["grasp"]["classes"] == list(GRASP_CLASSES)
+    assert [c["operator"] for c in s["timeline"]] == ["idle", "approach", "grasp", "idle"]
+    assert s["tasker"]["operator"] == "idle" and s["tasker"]["logical_state"]["hand_visible"] is True
+    assert s["trial"]["trial_id"] == "trial-1" and s["trial"]["elapsed_s"] == pytest.approx(0.5)
+    assert s["robot"]["mode"] == "executing"
+    assert s["feed"]["detail"] == {"frame": 3, "frames": 30}
+    assert {h["service"] for h in s["services"]} >= set(topics.SERVICES)
+    assert [c["name"] for c in s["class_colors"]] == list(GRASP_CLASSES)
+
+
+def _trial(i, method, outcome="success", **kw):
+    return TrialRecord(stamp_ns=i, trial_id=f"t{i}", method=method, outcome=outcome, **kw)
+
+
+def test_trials_and_table(panel):
+    client, store, _, _, app = panel
+    store.on_trial(_trial(1, "ours", plans_followed=2, plans_reached=1, grasp_attempts=1, grasp_successes=1,
+                          action_execution_s=10.0, total_execution_s=14.0, trial_duration_s=15.0))
+    store.on_trial(_trial(2, "ours", "hand_contact", plans_followed=2, plans_reached=2, grasp_attempts=2, grasp_successes=1,
+                          action_execution_s=12.0, total_execution_s=18.0, trial_duration_s=19.0, hand_contacts=1))
+    store.on_trial(_trial(3, "simple", "timeout", planning_success_rate=0.25))
+    store.on_trial(_trial(3, "simple", "timeout", planning_success_rate=0.5))  # re-sent: replaces
+    r = client.get("/api/trials")
+    assert r.status_code == 200
+    check(app, "/api/trials", "get", r)
+    t = r.json()
+    assert [x["trial_id"] for x in t["trials"]] == ["t1", "t2", "t3"]
+    rows = {row["method"]: row for row in t["table"]}
+    assert list(rows) == ["ours", "simple", "handpose"]
+    ours = rows["ours"]
+    assert ours["trials"] == 2 and ours["successes"] == 1 and ours["hand_contacts"] == 1
+    assert ours["planning_success_rate"] == pytest.approx(3 / 4)
+    assert ours["grasp_success_rate"] == pytest.approx(2 / 3)
+    assert ours["action_execution_s"] == pytest.approx(11.0) and ours["total_execution_s"] == pytest.approx(16.0)
+    assert ours["outcomes"]["hand_contact"] == 1
+    assert rows["simple"]["planning_success_rate"] == pytest.approx(0.5) and rows["simple"]["grasp_success_rate"] is None
+    assert rows["handpose"]["trials"] == 0 and rows["handpose"]["total_execution_s"] is None
+
+
+def test_aggregate_is_pure():
+    assert [r.trials for r in aggregate([])] == [0, 0, 0]
+
+
+def test_openapi_document_is_complete(panel):
+    _, _, _, _, app = panel
+    doc = app.openapi()
+    ops = {(p, m) for p, item in doc["paths"].items() for m in item}
+    assert ops == {("/healthz", "get"), ("/readyz", "get"), ("/api/status", "get"), ("/api/trials", "get"),
+                   ("/api/events", "get"), ("/api/control", "post"), ("/api/config", "get"), ("/api/config", "put")}
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            assert op.get("summary"), (path, method)
+            assert "200" in op["responses"]
+    for path, method in (("/api/control", "post"), ("/api/config", "put")):
+        op = doc["paths"][path][method]
+        assert op["security"] == [{"HTTPBearer": []}]
+        assert "401" in op["responses"] and "422" in op["responses"]
+        assert op["requestBody"]["content"]["application/json"]["examples"]
+    assert doc["paths"]["/api/status"]["get"]["responses"]["200"]["content"]["application/json"]["example"]
+    assert doc["paths"]["/api/trials"]["get"]["responses"]["200"]["content"]["application/json"]["example"]
+    assert "text/event-stream" in doc["paths"]["/api/events"]["get"]["responses"]["200"]["content"]
+    names = set(doc["components"]["schemas"])
+    assert {"GraspEstimate", "TaskerState", "RobotState", "ServiceStatus", "TrialRecord", "Control", "RobotCommand"} <= names
+    # the examples validate against their own schemas
+    for path in ("/api/status", "/api/trials"):
+        spec = doc["paths"][path]["get"]["responses"]["200"]["content"]["application/json"]
+        jsonschema.validate(spec["example"], {**spec["schema"], "components": doc["components"]}, cls=jsonschema.Draft202012Validator)
+
+
+def test_page_is_served(panel):
+    client, *_ = panel
+    r = client.get("/")
+    assert r.status_code == 200 and "text/html" in r.headers["content-type"]
+    for asset in ("/static/app.js", "/static/style.css"):
+        assert client.get(asset).status_code == 200
+    assert "E-STOP" in r.text and 'id="probs"' in r.text and 'id="timeline"' in r.text

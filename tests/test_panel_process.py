@@ -1,0 +1,175 @@
+"""The panel as a real process: live updates over SSE from a real feed, survival of bad input on
+HTTP and on the bus, a clean stop with a stream open, and the estop latency benchmark."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import pytest
+
+from services.classifier.model import DEFAULT_MODEL
+from services.panel.bench import estop_latency
+from shared import topics
+from shared.bus import Bus, wait_for
+from tests.conftest import free_port, loopback_settings
+
+FEED = DEFAULT_MODEL.parents[1] / "data" / "hold-pinch-side.mcap"
+TOKEN = "process-token"
+
+
+def start(name: str, cell: str, listen: int, connect: list[int], **env) -> subprocess.Popen:
+    e = dict(
+        os.environ,
+        HANDOVER_CELL=cell,
+        HANDOVER_HEARTBEAT_S="0.3",
+        HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{listen}"]',
+        HANDOVER_BUS__CONNECT="[" + ",".join(f'"tcp/127.0.0.1:{p}"' for p in connect) + "]",
+        **env,
+    )
+    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def read_events(url: str, n: int, timeout: float) -> list[tuple[str, dict]]:
+    """The first ``n`` events of the stream at ``url``."""
+    out: list[tuple[str, dict]] = []
+    with httpx.Client(timeout=timeout) as client, client.stream("GET", url) as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        event = None
+        deadline = time.monotonic() + timeout
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: "):
+                out.append((event, json.loads(line[6:])))
+                if len(out) >= n:
+                    break
+            if time.monotonic() > deadline:
+                break
+    return out
+
+
+@pytest.fixture
+def system(cell):
+    p_panel, p_rep, http_port = free_port(), free_port(), free_port()
+    panel = start("panel", cell, p_panel, [p_rep], HANDOVER_PANEL__PORT=str(http_port), HANDOVER_PANEL__TOKEN=TOKEN,
+                  HANDOVER_PANEL__REQUIRED='["camera_replay"]', HANDOVER_PANEL__EVENTS_PERIOD_S="0.1")
+    replay = start("camera_replay", cell, p_rep, [p_panel], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__LOOP="true",
+                   HANDOVER_REPLAY__START_DELAY_S="0.5")
+    base = f"http://127.0.0.1:{http_port}"
+
+    def ready():
+        try:
+            return httpx.get(base + "/readyz", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    try:
+        assert wait_for(ready, 45, 0.2), "panel never ready"
+        yield base, panel, replay, p_panel, p_rep
+    finally:
+        for p in (replay, panel):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                p.wait(timeout=10)
+
+
+def test_live_status_over_sse(system):
+    base, *_ = system
+    events = read_events(base + "/api/events", 8, 20)
+    status = [d for e, d in events if e == "status"]
+    assert [e for e, _ in events].count("trials") == 1  # once at connect, then only when a trial ends
+    assert len(status) >= 5
+    versions = [s["version"] for s in status]
+    assert versions == sorted(versions) and len(set(versions)) == len(versions), versions
+    assert wait_for(lambda: httpx.get(base + "/api/status").json()["feed"]["state"] == "playing", 10)
+    frames = set()
+    for _, s in read_events(base + "/api/events", 10, 20):
+        if s.get("feed", {}).get("detail"):
+            frames.add(s["feed"]["detail"].get("frame"))
+    assert len(frames) >= 2, f"the feed's position did not move in the stream: {frames}"
+
+
+def test_bad_input_does_not_kill_the_panel(system, cell):
+    base, panel, _, p_panel, _ = system
+    with httpx.Client(base_url=base, timeout=5) as c:
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        assert c.post("/api/control", content=b"\xff\xfe\x00garbage", headers={**auth, "Content-Type": "application/json"}).status_code in (400, 422)
+        assert c.post("/api/control", json=[1, 2, 3], headers=auth).status_code == 422
+        assert c.post("/api/control", json={"action": "estop" * 1000}, headers=auth).status_code == 422
+        assert c.put("/api/config", content=b"{" * 100_000, headers={**auth, "Content-Type": "application/json"}).status_code == 422
+        assert c.post("/api/control", data={"action": "pause"}, headers=auth).status_code == 422  # form, not JSON
+        assert c.get("/api/nothing").status_code == 404
+        assert c.delete("/api/status").status_code == 405
+    bus = Bus(loopback_settings(connect=[p_panel], cell=cell), "test")
+    try:
+        for topic in (topics.GRASP, topics.TASKER_STATE, topics.ROBOT_STATE, topics.TRIAL, topics.CONTROL):
+            bus.put_raw(topic.key(cell), b"\x00not a message")
+        beats = []
+        bus.subscribe(topics.STATUS, beats.append, service="panel")
+        assert wait_for(lambda: beats and sum(beats[-1].decode_errors.values()) >= 5, 10), beats[-1:] or "no heartbeat"
+    finally:
+        bus.close()
+    assert panel.poll() is None
+    assert httpx.get(base + "/healthz").json() == {"ok": True}
+
+
+def test_stops_within_2_s_with_a_stream_open(system):
+    base, panel, *_ = system
+    stop = threading.Event()
+
+    def hold():
+        try:
+            with httpx.Client(timeout=10) as c, c.stream("GET", base + "/api/events") as r:
+                for _ in r.iter_lines():
+                    if stop.is_set():
+                        return
+        except httpx.HTTPError:
+            pass
+
+    t = threading.Thread(target=hold, daemon=True)
+    t.start()
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    panel.send_signal(signal.SIGTERM)
+    assert panel.wait(timeout=5) == 0
+    assert time.monotonic() - t0 < 2.0
+    stop.set()
+
+
+def test_generated_token_is_printed(cell):
+    port, http_port = free_port(), free_port()
+    p = start("panel", cell, port, [], HANDOVER_PANEL__PORT=str(http_port))
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("panel token (HANDOVER_PANEL__TOKEN): ")
+        token = line.strip().rsplit(" ", 1)[1]
+        assert len(token) >= 24
+        assert wait_for(lambda: _get(f"http://127.0.0.1:{http_port}/healthz") == 200, 30, 0.2)
+        url = f"http://127.0.0.1:{http_port}/api/control"
+        assert httpx.post(url, json={"action": "pause"}).status_code == 401
+        assert httpx.post(url, json={"action": "pause"}, headers={"Authorization": f"Bearer {token}"}).status_code == 200
+    finally:
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=5) == 0
+
+
+def _get(url: str) -> int | None:
+    try:
+        return httpx.get(url, timeout=1).status_code
+    except httpx.HTTPError:
+        return None
+
+
+def test_estop_latency_to_the_robot_stand_in():
+    out = estop_latency(40)
+    assert out["missed"] == 0, out
+    assert out["command"]["n"] == 40 and out["robot"]["n"] == 40, out
+    assert out["robot"]["p99_ms"] <= 50.0, out
+    assert out["command"]["p99_ms"] <= 50.0, out

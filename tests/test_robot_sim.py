@@ -1,0 +1,209 @@
+"""The robot stand-in's core: limits, smooth stops, gripper feedback, the holding decision."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.planner.timing import parameterize
+from services.robot_sim.core import RobotSim
+from shared.geometry import matrix_pose
+from shared.messages import RobotCommand, Trajectory, Truth, TruthHand
+from shared.panda import A_MAX, Q_HOME, Q_MAX, Q_MIN, V_MAX, tcp_pose
+from shared.settings import RobotSimSettings
+
+RATE = 100.0
+SLACK = RobotSimSettings().limit_slack
+GOAL = Q_HOME + np.array([0.9, 0.4, -0.5, 0.5, 0.6, -0.4, 0.8])
+
+
+def cmd(kind="trajectory", **kw) -> RobotCommand:
+    cmd.n = getattr(cmd, "n", 0) + 1
+    return RobotCommand(stamp_ns=0, command_id=f"c{cmd.n}", kind=kind, **kw)
+
+
+def run(sim: RobotSim, seconds: float, dt: float = 1 / RATE):
+    qs, dqs = [sim.q.copy()], [sim.dq.copy()]
+    for _ in range(round(seconds / dt)):
+        sim.step(dt)
+        qs.append(sim.q.copy())
+        dqs.append(sim.dq.copy())
+    return np.array(qs), np.array(dqs)
+
+
+def test_a_planned_trajectory_runs_within_the_limits_and_ends_on_its_goal():
+    traj = parameterize(np.array([Q_HOME, Q_HOME + 0.5 * (GOAL - Q_HOME), GOAL]), trajectory_id="t1")
+    for dt in (1 / RATE, 1 / 1000):
+        sim = RobotSim()
+        ack = sim.command(cmd(trajectory=traj))
+        assert ack.accepted, ack.reason
+        qs, dqs = run(sim, traj.duration + 0.05, dt)
+        assert np.all(np.abs(dqs) <= V_MAX * (1 + SLACK))
+        acc = np.abs(np.diff(dqs, axis=0)) / dt
+        assert np.all(acc <= A_MAX * (1 + SLACK)), acc.max(axis=0) / A_MAX
+        assert np.all(qs >= Q_MIN) and np.all(qs <= Q_MAX)
+        assert np.allclose(sim.q, GOAL) and sim.mode == "idle"
+        st = sim.state(5)
+        assert st.trajectory_id == "t1" and st.trajectory_progress == 1.0
+        assert st.mode == "idle" and max(abs(v) for v in st.dq) == 0.0
+    # it moved at a sizeable fraction of the limits, so the check above means something
+    assert np.abs(dqs).max(axis=0).max() > 0.5 * V_MAX.min()
+
+
+def _traj(P, V, t, tid="bad") -> Trajectory:
+    return Trajectory(trajectory_id=tid, times=np.asarray(t, float), positions=np.asarray(P, float), velocities=np.asarray(V, float))
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("outside", "outside"),
+    ("velocity", "V_MAX"),
+    ("teleport", "over V_MAX"),
+    ("acceleration", "A_MAX"),
+    ("start", "starts"),
+    ("moving end", "at rest"),
+])
+def test_a_trajectory_that_breaks_a_limit_is_refused_with_the_reason(case, needle):
+    q = Q_HOME.copy()
+    t = [0.0, 0.5, 1.0]
+    P = np.array([q, q, q])
+    V = np.zeros((3, 7))
+    if case == "outside":
+        P[1, 3] = Q_MAX[3] + 0.1
+    elif case == "velocity":
+        V[1, 0] = V_MAX[0] * 1.5
+    elif case == "teleport":
+        P[1, 0] += 2.0
+    elif case == "acceleration":
+        t = [0.0, 0.01, 0.02]
+        P[1, 0] += 0.011
+        P[2, 0] += 0.022
+        V[1, 0] = 2.0  # 0 -> 2 rad/s in 10 ms: 200 rad/s^2
+    elif case == "start":
+        P = P + 0.05
+    elif case == "moving end":
+        V[2, 0] = 0.5
+    sim = RobotSim()
+    before = sim.state(0)
+    c = cmd(trajectory=_traj(P, V, t))
+    ack = sim.command(c)
+    assert not ack.accepted and needle in ack.reason
+    run(sim, 0.5)
+    st = sim.state(0)
+    assert st.rejected_command_id == c.command_id and needle in st.rejected_reason
+    assert st.q == before.q and st.mode == "idle" and st.last_command_id == ""
+
+
+def test_a_trajectory_while_moving_is_refused_and_estop_latches():
+    traj = parameterize(np.array([Q_HOME, GOAL]), trajectory_id="t")
+    sim = RobotSim()
+    assert sim.command(cmd(trajectory=traj)).accepted
+    run(sim, 0.2)
+    ack = sim.command(cmd(trajectory=traj))
+    assert not ack.accepted and "stop first" in ack.reason
+    assert sim.command(cmd("stop", estop=True)).accepted
+    run(sim, 1.0)
+    assert sim.mode == "estopped"
+    for c in (cmd("gripper", gripper_width=0.0), cmd(trajectory=parameterize(np.array([sim.q, Q_HOME]), trajectory_id="u"))):
+        ack = sim.command(c)
+        assert not ack.accepted and "estopped" in ack.reason
+    assert sim.command(cmd("stop", reset=True)).accepted and sim.mode == "idle"
+    assert sim.command(cmd("gripper", gripper_width=0.0)).accepted
+
+
+def test_a_stop_decelerates_smoothly_within_a_max_along_the_motion():
+    traj = parameterize(np.array([Q_HOME, GOAL]), trajectory_id="t")
+    sim = RobotSim()
+    sim.command(cmd(trajectory=traj))
+    run(sim, 0.35)
+    v0 = sim.dq.copy()
+    assert np.abs(v0).max() > 1.0  # at speed
+    q0 = sim.q.copy()
+    assert sim.command(cmd("stop")).accepted and sim.mode == "stopping"
+    dt = 1 / 1000
+    _, dqs = run(sim, 1.0, dt)
+    acc = np.abs(np.diff(dqs, axis=0)) / dt
+    assert np.all(acc <= A_MAX * (1 + 1e-6))
+    assert sim.mode == "idle" and np.all(sim.dq == 0)
+    moving = np.nonzero(np.abs(dqs).max(axis=1) > 0)[0]
+    t_stop = (moving[-1] + 1) * dt
+    assert t_stop == pytest.approx(float(np.max(np.abs(v0) / A_MAX)), abs=2 * dt)
+    # every joint slowed monotonically and the arm kept going the way it went
+    speed = np.abs(dqs)
+    assert np.all(np.diff(speed, axis=0) <= 1e-12)
+    d = sim.q - q0
+    assert float(d @ v0) / (np.linalg.norm(d) * np.linalg.norm(v0)) > 0.999
+    assert np.allclose(d, 0.5 * v0 * t_stop, atol=1e-3)
+
+
+def test_the_gripper_moves_at_the_commanded_speed_with_width_feedback():
+    sim = RobotSim()
+    assert sim.width == pytest.approx(0.08)
+    sim.command(cmd("gripper", gripper_width=0.0, gripper_speed=0.05))
+    widths = []
+    for _ in range(200):
+        sim.step(0.01)
+        st = sim.state(0)
+        widths.append((st.gripper_width, st.gripper_moving))
+    assert widths[39][0] == pytest.approx(0.08 - 0.05 * 0.4, abs=1e-6) and widths[39][1]
+    assert widths[-1] == (0.0, False) and not sim.state(0).gripper_holding  # nothing between the fingers
+    sim.command(cmd("gripper", gripper_width=0.08, gripper_speed=0.1))
+    run(sim, 0.4)
+    assert sim.width == pytest.approx(0.04, abs=1e-6)
+    run(sim, 0.5)
+    assert sim.width == pytest.approx(0.08) and not sim.gripper_moving
+
+
+def _truth_at(T_block: np.ndarray, holding: bool = True) -> Truth:
+    pose = matrix_pose(T_block)
+    return Truth(stamp_ns=0, hands=[TruthHand(side="right", label="pinch-side", holding=holding,
+                                              hand_position=tuple(T_block[:3, 3] + [0.0, 0.0, -0.06]),
+                                              object_pose=tuple(pose.position) + tuple(pose.orientation))])
+
+
+@pytest.mark.parametrize("offset, held", [((0.0, 0.0, 0.0), True), ((0.0, 0.01, 0.005), True),
+                                          ((0.06, 0.0, 0.0), False), ((0.0, 0.0, 0.05), False)])
+def test_the_gripper_holds_the_block_only_when_it_is_between_the_fingers(offset, held):
+    sim = RobotSim()
+    T = tcp_pose(sim.q)
+    B = T.copy()
+    B[:3, 3] = T[:3, :3] @ np.array(offset) + T[:3, 3]  # offset in the TCP frame (x, closing y, approach z)
+    sim.observe_truth(_truth_at(B))
+    sim.command(cmd("gripper", gripper_width=0.0))
+    run(sim, 1.0)
+    st = sim.state(0)
+    assert st.gripper_holding is held and st.object_attached is held
+    assert st.gripper_width == pytest.approx(0.04 if held else 0.0, abs=1e-6)
+
+
+def test_a_held_block_moves_with_the_gripper_and_drops_to_the_table_when_released():
+    sim = RobotSim()
+    T = tcp_pose(sim.q)
+    sim.observe_truth(_truth_at(T))
+    sim.command(cmd("gripper", gripper_width=0.0))
+    run(sim, 1.0)
+    assert sim.holding
+    sim.observe_truth(_truth_at(T, holding=True))  # the recorded hand still "holds" it where it was
+    traj = parameterize(np.array([Q_HOME, GOAL]), trajectory_id="carry")
+    sim.command(cmd(trajectory=traj))
+    run(sim, traj.duration + 0.05)
+    T_end = tcp_pose(sim.q)
+    assert np.allclose(sim.state(0).object_position, T_end[:3, 3], atol=1e-6)
+    sim.command(cmd("gripper", gripper_width=0.08))
+    run(sim, 0.6)
+    st = sim.state(0)
+    assert not st.object_attached and not st.gripper_holding
+    x, y, z = st.object_position
+    assert (x, y) == pytest.approx(tuple(T_end[:2, 3]), abs=1e-6) and 0.0 < z <= 0.04
+
+
+def test_without_truth_or_with_stale_truth_the_gripper_closes_fully():
+    sim = RobotSim()
+    sim.command(cmd("gripper", gripper_width=0.0))
+    run(sim, 1.0)
+    assert sim.width == 0.0 and not sim.holding
+    sim = RobotSim()
+    sim.observe_truth(_truth_at(tcp_pose(sim.q)))
+    run(sim, RobotSimSettings().truth_timeout_s + 0.1)  # the recording stopped long ago
+    sim.command(cmd("gripper", gripper_width=0.0))
+    run(sim, 1.0)
+    assert sim.width == 0.0 and not sim.holding

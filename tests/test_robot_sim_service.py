@@ -1,0 +1,66 @@
+"""The robot stand-in as a real process: RobotState at >= 100 Hz, commands, refusals with reasons."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from services.planner.timing import parameterize
+from shared import topics
+from shared.bus import Bus, wait_for
+from shared.messages import RobotCommand, Trajectory
+from shared.panda import Q_HOME, Q_MAX
+from tests.conftest import free_port, loopback_settings
+
+
+def test_robot_sim_publishes_state_at_100_hz_runs_commands_and_refuses_bad_ones(cell):
+    port = free_port()
+    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{port}"]', HANDOVER_HEARTBEAT_S="0.3")
+    proc = subprocess.Popen([sys.executable, "-m", "services.robot_sim"], env=env)
+    bus = Bus(loopback_settings(connect=[port], cell=cell), "test")
+    states, status = [], {}
+    try:
+        bus.subscribe(topics.ROBOT_STATE, lambda s: states.append((time.monotonic(), s)))
+        bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s), service="robot_sim")
+        assert wait_for(lambda: len(states) > 50, 20)
+        n0, t0 = len(states), time.monotonic()
+        time.sleep(2.0)
+        rate = (len(states) - n0) / (time.monotonic() - t0)
+        assert rate >= 95, f"RobotState at {rate:.1f} Hz"
+        assert np.allclose(states[-1][1].q, Q_HOME) and states[-1][1].mode == "idle"
+
+        # a trajectory outside the joint limits is refused, with the reason, and nothing moves
+        bad = Q_HOME.copy()
+        bad[3] = Q_MAX[3] + 0.2
+        traj = Trajectory(trajectory_id="bad", times=np.array([0.0, 1.0]), positions=np.array([Q_HOME, bad]),
+                          velocities=np.zeros((2, 7)))
+        bus.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=0, cell=cell, command_id="bad-1", kind="trajectory", trajectory=traj))
+        assert wait_for(lambda: states[-1][1].rejected_command_id == "bad-1", 5)
+        assert "outside" in states[-1][1].rejected_reason and np.allclose(states[-1][1].q, Q_HOME)
+        assert wait_for(lambda: "bad-1" in (status.get("robot_sim").last_error or ""), 5)
+        assert status["robot_sim"].detail["refused"] == 1
+
+        # a good one runs to its end; the gripper closes with feedback
+        goal = Q_HOME + np.array([0.3, 0.2, 0.0, 0.2, 0.0, -0.2, 0.3])
+        good = parameterize(np.array([Q_HOME, goal]), trajectory_id="good")
+        bus.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=0, cell=cell, command_id="go-1", kind="trajectory", trajectory=good))
+        assert wait_for(lambda: states[-1][1].mode == "executing", 5)
+        assert wait_for(lambda: states[-1][1].mode == "idle" and states[-1][1].trajectory_progress == 1.0, 10)
+        assert np.allclose(states[-1][1].q, goal, atol=1e-9)
+        bus.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=0, cell=cell, command_id="g-1", kind="gripper", gripper_width=0.0))
+        assert wait_for(lambda: states[-1][1].gripper_moving, 5)
+        assert wait_for(lambda: states[-1][1].gripper_width == 0.0 and not states[-1][1].gripper_moving, 5)
+
+        # garbage is counted, not fatal
+        bus.put_raw(topics.ROBOT_COMMAND.key(cell), b"not a command")
+        assert wait_for(lambda: status["robot_sim"].decode_errors.get("RobotCommand", 0) >= 1, 5)
+        assert proc.poll() is None
+    finally:
+        bus.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0

@@ -1,0 +1,111 @@
+"""``run_feed``: every process on a recorded feed over loopback Zenoh, and the trials it yields.
+
+The feed is cached_feed("present-on-open-palm", 0): a person brings the block over the table and
+holds it out on an open palm for 6 s (7.5 s in all; recorded into the cache on first use, about
+20 s here). The planner's sight-line margin is set to 0.10 m for the run: with this feed's
+camera (beside the robot, 30 degrees above the block) the default 0.06 m counts the gripper's own
+fingers around the block as occluding it, and every top grasp is refused (see the report).
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from services.run import run_feed
+from shared.settings import Settings
+from tests.conftest import free_port
+
+DROP_XY = (0.30, -0.42)
+"""Where the planner's drop configuration puts the TCP (services.planner.core.Q_DROP)."""
+
+
+@pytest.fixture(scope="module")
+def feed():
+    from shared.world.episodes import cached_feed
+
+    return cached_feed("present-on-open-palm", 0)
+
+
+def _base_port() -> int:
+    while True:  # six consecutive free ports (the launcher's layout)
+        base = free_port()
+        if base + 6 < 65000 and all(_free(base + i) for i in range(6)):
+            return base
+
+
+def _free(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def test_a_recorded_handover_completes_and_its_trial_record_arrives(feed, cell):
+    settings = Settings(cell=cell, launcher={"base_port": _base_port()}, planner={"sight_margin_m": 0.10})
+    lines = []
+    t0 = time.monotonic()
+    records = run_feed(feed, "ours", settings, progress=lines.append, settle_s=15.0)
+    wall = time.monotonic() - t0
+    assert records, "no TrialRecord arrived:\n" + "\n".join(lines[-15:])
+    first = records[0]
+    assert first["outcome"] == "success", "\n".join(lines[-15:])
+    assert first["method"] == "ours" and first["scenario"] == feed.stem
+    assert first["grasp_successes"] == 1 and first["grasp_success_rate"] == 1.0
+    assert first["plans_reached"] >= 1 and first["planning_success_rate"] > 0
+    assert 0 < first["action_execution_s"] <= first["total_execution_s"] <= first["trial_duration_s"] < 7.5
+    assert first["contacts_measured"] and first["hand_contacts"] == 0
+    x, y, z = first["object_position"]  # the block lies on the table below the drop pose
+    assert abs(x - DROP_XY[0]) < 0.04 and abs(y - DROP_XY[1]) < 0.04 and 0.0 < z < 0.05
+    assert wall < 60, f"run took {wall:.1f} s"
+    assert any("replay finished" in line for line in lines)
+
+
+def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_still_completes(cell):
+    """The fault test: SIGKILL the classifier while the tasker follows its plan. Within 0.5 s the
+    robot stops or backs off; the launcher restarts the classifier; the handover completes. A
+    12 s version of the feed (the hold goes on), so there is time left after the restart."""
+    import os
+    import signal
+    import threading
+
+    from services.launcher import endpoints
+    from shared import topics
+    from shared.bus import Bus, wait_for
+    from shared.world.episodes import cached_feed
+
+    path = cached_feed("present-on-open-palm", 0, duration=12.0)
+    base = _base_port()
+    settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10})
+    out: dict = {}
+    runner = threading.Thread(target=lambda: out.setdefault("records", run_feed(path, "ours", settings, settle_s=15.0)))
+    runner.start()
+    eps = endpoints(base)
+    watch = Settings(cell=cell, bus={"connect": [eps[n] for n in ("tasker", "robot_sim", "classifier")]})
+    ops, robot, status = [], [], {}
+    with Bus(watch, "fault-test") as bus:
+        bus.subscribe(topics.TASKER_STATE, lambda s: ops.append((time.monotonic(), s.operator)))
+        bus.subscribe(topics.ROBOT_STATE, lambda s: robot.append((time.monotonic(), s.mode)))
+        bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
+        assert wait_for(lambda: ops and ops[-1][1] == "follow plan", 60), ops[-5:]
+        pid = status["classifier"].pid
+        t_kill = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        assert wait_for(lambda: any(t > t_kill and m != "executing" for t, m in robot)
+                        or any(t > t_kill and o in ("wait for human", "avoid human") for t, o in ops), 2.0)
+        reacted = min([t for t, m in robot if t > t_kill and m != "executing"]
+                      + [t for t, o in ops if t > t_kill and o in ("wait for human", "avoid human")])
+        assert reacted - t_kill <= 0.5, f"the robot reacted {reacted - t_kill:.2f} s after the kill"
+        assert any(t > t_kill and o in ("wait for human", "avoid human") for t, o in ops)
+        assert wait_for(lambda: status.get("classifier") is not None and status["classifier"].pid != pid, 30)
+        jitter = status["tasker"].detail
+    runner.join(timeout=90)
+    records = out.get("records")
+    assert records and records[0]["outcome"] == "success", records
+    print(f"reaction {reacted - t_kill:.3f} s; tasker tick jitter p50 {jitter['tick_jitter_p50_ms']} ms, "
+          f"p99 {jitter['tick_jitter_p99_ms']} ms, max {jitter['tick_jitter_max_ms']} ms")

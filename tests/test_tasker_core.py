@@ -1,0 +1,345 @@
+"""The executive in lockstep with the real planner and robot cores: scripted hands, operator traces.
+
+Each test scripts what perception reports (a GraspEstimate per hand, the truth of where the
+block is) and runs ``Executive.tick`` at 10 Hz against ``RobotSim`` stepped at 100 Hz and
+``Planner.plan`` answering each request by the next tick. Assertions are on the operator trace
+(consecutive repeats collapsed), the logical state, what reached the robot, and TrialRecords.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.planner.core import Planner
+from services.robot_sim.core import RobotSim
+from services.tasker.core import Executive, Observation, PlanReply, Seen
+from shared.geometry import matrix_pose
+from shared.messages import (
+    CameraInfo,
+    Control,
+    GraspEstimate,
+    PlanRequest,
+    RobotCommand,
+    TaskerState,
+    TrialRecord,
+    Truth,
+    TruthHand,
+)
+from shared.settings import TaskerSettings
+from shared.taxonomy import (
+    CANONICAL_FRAMES,
+    GRASP_CLASSES,
+    HOLDING_CLASSES,
+    canonical_grasp_pose,
+)
+from shared.world.scene import look_at
+
+DT = 0.1
+SIM_STEPS = 10
+PALM_UP = np.array([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+"""Wrist axes of a right hand reaching towards the robot, palm up (shared.taxonomy's frame)."""
+WRIST = np.array([0.62, 0.05, 0.22])
+CAMERA = CameraInfo(stamp_ns=0, width=640, height=576, fx=504.0, fy=504.0, cx=320.0, cy=288.0,
+                    base_from_camera=matrix_pose(look_at((0.9, 0.8, 0.8), (0.55, 0.0, 0.25))))
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return Planner()
+
+
+class Hand:
+    """One scripted hand: where its wrist is, what it does, whether perception sees it."""
+
+    def __init__(self, side="right", label="on-open-palm", wrist=WRIST, visible=True, block_there=True):
+        self.side, self.label, self.wrist = side, label, np.array(wrist, dtype=float)
+        self.visible, self.block_there = visible, block_there
+
+    def frames(self):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = PALM_UP, self.wrist
+        palm = self.wrist + PALM_UP @ np.array([0.07, 0.0, 0.0])
+        holding = self.label in HOLDING_CLASSES
+        probs = [0.0] * len(GRASP_CLASSES)
+        probs[GRASP_CLASSES.index(self.label)] = 1.0
+        est = GraspEstimate(stamp_ns=1, source_stamp_ns=1, side=self.side, status="ok", label=self.label, probabilities=probs,
+                            entropy=0.0, hand_has_obj=holding, hand_position=tuple(palm), hand_pose=matrix_pose(T),
+                            grasp_pose=matrix_pose(canonical_grasp_pose(self.label, T, self.side)) if holding else None)
+        obj = None
+        if holding and self.block_there:
+            B = T.copy()
+            B[:3, 3] = self.wrist + PALM_UP @ np.array(CANONICAL_FRAMES[self.label].nominal_center)
+            obj = tuple(B[:3, 3]) + tuple(matrix_pose(B).orientation)
+        truth = TruthHand(side=self.side, label=self.label, holding=holding and self.block_there,
+                          hand_position=tuple(palm), object_pose=obj)
+        return est, truth
+
+
+class World:
+    """Lockstep executive + robot_sim core + planner core."""
+
+    def __init__(self, planner, hands, settings: TaskerSettings | None = None):
+        self.ex = Executive(settings or TaskerSettings())
+        self.sim = RobotSim()
+        self.planner = planner
+        self.hands = hands
+        self.now = 0.0
+        self.seen: dict[str, Seen] = {}
+        self.replies: list[PlanReply] = []
+        self.controls: list[Control] = []
+        self.commands: list[tuple[float, RobotCommand]] = []
+        self.requests: list[PlanRequest] = []
+        self.records: list[TrialRecord] = []
+        self.states: list[TaskerState] = []
+
+    def tick(self):
+        truth = Truth(stamp_ns=1, hands=[])
+        for h in self.hands:
+            est, th = h.frames()
+            if h.visible:
+                self.seen[h.side] = Seen(est, self.now)
+            truth.hands.append(th)
+        self.sim.observe_truth(truth)
+        obs = Observation(estimates=dict(self.seen), camera=CAMERA, robot=Seen(self.sim.state(1), self.now),
+                          truth=Seen(truth, self.now), plan_replies=self.replies, controls=self.controls)
+        self.replies, self.controls = [], []
+        for m in self.ex.tick(obs, self.now):
+            if isinstance(m, RobotCommand):
+                self.commands.append((self.now, m))
+                self.sim.command(m)
+            elif isinstance(m, PlanRequest):
+                self.requests.append(m)
+                try:
+                    self.replies.append(PlanReply(m.request_id, self.planner.plan(m)))
+                except ValueError as exc:
+                    self.replies.append(PlanReply(m.request_id, None, str(exc)))
+            elif isinstance(m, TrialRecord):
+                self.records.append(m)
+            elif isinstance(m, TaskerState):
+                self.states.append(m)
+        for _ in range(SIM_STEPS):
+            self.sim.step(DT / SIM_STEPS)
+        self.now += DT
+
+    def run(self, seconds: float, until=None):
+        for _ in range(round(seconds / DT)):
+            self.tick()
+            if until is not None and until(self):
+                return True
+        return False
+
+    def ops(self, since: float = -1.0) -> list[str]:
+        out = []
+        for e in self.ex.trace:
+            if e.time >= since and (not out or out[-1] != e.operator):
+                out.append(e.operator)
+        return out
+
+    @property
+    def operator(self) -> str:
+        return self.ex.trace[-1].operator
+
+
+def test_the_operators_are_the_papers_in_priority_order():
+    names = [op.name for op in Executive().executor.operators]
+    assert names == ["open gripper", "wait for human", "avoid human", "drop object", "go to drop", "grasp object",
+                     "follow plan", "find plan", "find feasible goals"]
+    ops = {op.name: op for op in Executive().executor.operators}
+    assert str(ops["find feasible goals"].preconditions) == "stable and hand_over_table and hand_has_obj"
+    assert str(ops["open gripper"].preconditions) == "has_obj and gripper_fully_closed"
+    assert ops["grasp object"].blocking and sum(op.blocking for op in ops.values()) == 1
+
+
+def test_a_hand_not_yet_stable_means_wait(planner):
+    hand = Hand(visible=False)
+    w = World(planner, [hand])
+    w.run(0.5)
+    hand.visible = True
+    w.run(0.4)  # observed for 4 ticks: not yet the 5 that make it stable
+    assert set(w.ops()) == {"wait for human"} and not w.requests
+    w.run(0.3)
+    assert "find feasible goals" in w.ops()
+    # a hand that keeps moving faster than lambda per tick is never stable
+    moving = Hand()
+    w2 = World(planner, [moving])
+    for k in range(30):
+        moving.wrist = WRIST + np.array([0.0, 0.03 * (k % 2), 0.0])
+        w2.tick()
+    assert set(w2.ops()) == {"wait for human"} and not w2.requests and not w2.commands
+
+
+def test_a_stable_holding_hand_is_taken_and_the_block_dropped(planner):
+    w = World(planner, [Hand()])
+    assert w.run(15.0, until=lambda w: w.records)
+    assert w.ops()[:7] == ["wait for human", "find feasible goals", "find plan", "follow plan", "grasp object",
+                           "go to drop", "drop object"]
+    rec = w.records[0]
+    assert rec.outcome == "success" and rec.grasp_success_rate == 1.0 and rec.planning_success_rate == 1.0
+    assert rec.plans_followed == rec.plans_reached == 1 and rec.backoffs == 0 and rec.replans == 0
+    assert 0 < rec.action_execution_s <= rec.total_execution_s <= rec.trial_duration_s
+    assert rec.contacts_measured and rec.hand_contacts == 0
+    # the block was carried to the drop and let go there: on the table, below the drop TCP
+    x, y, z = rec.object_position
+    assert abs(x - 0.30) < 0.03 and abs(y + 0.42) < 0.03 and 0.0 < z < 0.05
+    assert not w.sim.holding and w.sim.width > 0.07
+    # every command reached the robot and was accepted; each plan request went out once
+    assert w.sim.counts["refused"] == 0
+    kinds = [r.kind for r in w.requests]
+    assert kinds == ["grasp", "drop"] and w.requests[0].method == "ours" and w.requests[0].label == "on-open-palm"
+    assert {o.name for o in w.requests[0].obstacles} >= {"table", "block", "camera"}
+    # the logical state was recorded every tick, and published
+    assert len(w.ex.trace) == len(w.states) and all(set(e.state) >= {"stable", "has_obj"} for e in w.ex.trace)
+
+
+def test_the_hand_moving_during_follow_plan_invalidates_the_goal(planner):
+    hand = Hand()
+    w = World(planner, [hand])
+    assert w.run(8.0, until=lambda w: w.operator == "follow plan")
+    started = w.now - DT - 1e-9
+    # the hand drifts 1.5 cm per tick (slower than lambda, so it stays stable) for 6 cm
+    for _ in range(4):
+        hand.wrist = hand.wrist + np.array([0.0, 0.015, 0.0])
+        w.tick()
+    assert w.run(15.0, until=lambda w: w.records)
+    after = [e for e in w.ex.trace if e.time >= started]
+    invalid = next(e for e in after if e.state["has_goal"] and not e.state["is_goal_valid"])
+    assert invalid.state["stable"]
+    ops = w.ops(since=started)
+    assert ops[:2] == ["follow plan", "find feasible goals"]
+    assert ops.count("find feasible goals") >= 1 and "drop object" in ops
+    assert len([r for r in w.requests if r.kind == "grasp"]) >= 2
+    rec = w.records[0]
+    assert rec.outcome == "success" and rec.replans >= 1
+    # the second plan went to where the block is now
+    second = [r for r in w.requests if r.kind == "grasp"][-1]
+    assert second.object_pose.position[1] == pytest.approx(w.requests[0].object_pose.position[1] + 0.06, abs=1e-6)
+    # a jump (faster than lambda) stops the robot first: wait, then new goals
+    hand2 = Hand()
+    w2 = World(planner, [hand2])
+    assert w2.run(8.0, until=lambda w: w.operator == "follow plan")
+    t = w2.now
+    hand2.wrist = hand2.wrist + np.array([0.0, 0.08, 0.0])
+    w2.run(3.0)
+    assert w2.ops(since=t - DT - 1e-9)[:3] == ["follow plan", "wait for human", "find feasible goals"]
+
+
+def test_a_hand_within_20_cm_outside_the_cone_makes_the_robot_back_off(planner):
+    other = Hand(side="left", label="others", visible=False)
+    w = World(planner, [Hand(), other])
+    assert w.run(8.0, until=lambda w: w.operator == "follow plan")
+    w.run(0.2)
+    tcp = w.ex.T_tcp[:3, 3]
+    other.wrist = tcp + np.array([0.0, 0.12, 0.0]) - PALM_UP @ np.array([0.07, 0.0, 0.0])  # palm 12 cm from the TCP
+    other.visible = True
+    t = w.now
+    w.run(0.3)
+    first = next(e for e in w.ex.trace if e.time >= t and e.operator != "follow plan")
+    assert first.operator == "avoid human" and first.state["too_close_to_hand"] and not first.state["in_approach_region"]
+    w.run(2.0)
+    assert any(r.kind == "joint" for r in w.requests)  # a plan home
+    other.visible = False  # the other hand goes away: the handover resumes
+    assert w.run(15.0, until=lambda w: w.records)
+    assert w.records[0].outcome == "success" and w.records[0].backoffs >= 1
+
+
+def test_an_empty_hand_is_never_approached(planner):
+    w = World(planner, [Hand(label="waiting")])
+    w.run(5.0)
+    assert set(w.ops()) == {"wait for human"}
+    assert not w.requests and w.sim.counts["trajectories"] == 0 and not w.records and w.ex.trial is None
+    assert all(not e.state["hand_has_obj"] and e.state["stable"] for e in list(w.ex.trace)[10:])
+
+
+def test_a_gripper_closing_fully_opens_and_recovers(planner):
+    hand = Hand(block_there=False)  # perception says a block; there is none between the fingers
+    w = World(planner, [hand])
+    assert w.run(10.0, until=lambda w: "open gripper" in w.ops())
+    ops = w.ops()
+    i = ops.index("open gripper")
+    assert ops[i - 1] == "grasp object"
+    opened = next(e for e in w.ex.trace if e.operator == "open gripper")
+    assert opened.state["has_obj"] and opened.state["gripper_fully_closed"]
+    w.run(1.5)
+    assert not w.ex.memory["has_obj"] and w.sim.width > 0.07 and "go to drop" not in w.ops()
+    assert w.ex.trial.grasp_attempts == 1 and w.ex.trial.grasp_successes == 0
+    hand.block_there = True  # the person holds it properly now: the next attempt takes it
+    assert w.run(20.0, until=lambda w: w.records)
+    rec = w.records[0]
+    assert rec.outcome == "success" and rec.grasp_attempts >= 2 and rec.grasp_success_rate < 1.0
+
+
+def test_stale_perception_stops_the_robot_and_nothing_moves_until_it_is_back(planner):
+    hand = Hand()
+    w = World(planner, [hand])
+    assert w.run(8.0, until=lambda w: w.operator == "follow plan")
+    w.run(0.2)
+    assert w.sim.mode == "executing"
+    hand.visible = False  # the classifier dies: its last estimate ages
+    t = w.now
+    w.run(0.5)
+    assert w.sim.mode in ("idle", "stopping") and w.operator == "wait for human"
+    stop_at = next(at for at, c in w.commands if at >= t and c.kind == "stop")
+    assert stop_at - t <= TaskerSettings().perception_timeout_s + 2 * DT
+    n = w.sim.counts["trajectories"]
+    w.run(3.0)
+    assert w.sim.counts["trajectories"] == n and w.sim.mode == "idle"
+    assert all(c.kind != "trajectory" for at, c in w.commands if at >= t)
+    hand.visible = True
+    assert w.run(15.0, until=lambda w: w.records)
+    assert w.records[0].outcome == "success"
+
+
+def test_controls_pause_estop_reset_and_method(planner):
+    w = World(planner, [Hand()])
+    assert w.run(8.0, until=lambda w: w.operator == "follow plan")
+    w.controls.append(Control(stamp_ns=0, action="pause"))
+    w.run(0.5)
+    assert w.operator == "paused" and w.sim.mode == "idle" and w.states[-1].paused
+    w.controls.append(Control(stamp_ns=0, action="set_method", method="simple"))
+    w.controls.append(Control(stamp_ns=0, action="resume"))
+    w.run(2.0, until=lambda w: w.requests[-1].method == "simple")
+    assert w.requests[-1].method == "simple" and w.states[-1].method == "simple"
+    w.controls.append(Control(stamp_ns=0, action="estop"))
+    w.tick()
+    assert any(c.estop for _, c in w.commands) and w.operator == "estopped"
+    assert w.records and w.records[-1].outcome == "aborted"
+    w.run(0.5)
+    assert w.sim.mode == "estopped"
+    w.controls.append(Control(stamp_ns=0, action="reset"))
+    w.run(0.3)
+    assert w.sim.mode != "estopped" and w.operator != "estopped"
+    w.controls.append(Control(stamp_ns=0, action="stop"))
+    w.run(0.3)
+    assert w.operator == "stopped" and not w.states[-1].running
+
+
+def test_a_trial_ends_when_the_person_leaves():
+    s = TaskerSettings(hand_gone_s=1.0)
+    hand = Hand()
+    w = World(Planner(), [hand], s)
+    w.run(0.3)
+    assert w.ex.trial is not None
+    hand.visible = False
+    w.run(1.5)
+    assert w.records and w.records[0].outcome == "aborted" and w.records[0].trial_duration_s == pytest.approx(1.3, abs=0.25)
+    assert math.isclose(w.records[0].trial_duration_s, w.records[0].ticks * DT, abs_tol=0.25)
+
+
+def test_odd_input_is_counted_and_survived(planner):
+    w = World(planner, [Hand()])
+    w.run(0.3)
+    # a reply nobody asked for, a malformed ok reply to the real request, and an estimate with no wrist pose
+    w.replies.append(PlanReply("nobody-asked", None, "?"))
+    w.run(1.0, until=lambda w: w.requests)
+    rid = w.requests[-1].request_id
+    w.replies = [PlanReply(rid, w.planner.plan(w.requests[-1]).model_copy(update={"approach": None}))]
+    w.tick()
+    assert w.ex.counts["late_replies"] >= 1
+    odd = Hand()
+    est, _ = odd.frames()
+    w.seen["left"] = Seen(est.model_copy(update={"side": "left", "hand_pose": None}), w.now)
+    assert w.run(15.0, until=lambda w: w.records)
+    assert w.records[0].outcome == "success" and w.sim.counts["refused"] == 0
