@@ -85,7 +85,10 @@ def evaluate(
 
         key = "unseen_subjects" if data is not None else f"feed:{feed.name}"
         card = dict(net.card)
-        card.setdefault("accuracy", {})[key] = {k: result[k] for k in ("n", "accuracy", "per_class", "detection_rate", "source")}
+        entry = {k: result[k] for k in ("n", "accuracy", "per_class", "detection_rate", "source")}
+        if result.get("steady"):
+            entry["steady"] = {k: result["steady"][k] for k in ("n", "accuracy", "per_class")}
+        card.setdefault("accuracy", {})[key] = entry
         card_path(net.path).write_text(json.dumps(card, indent=1))
         console.print(f"recorded under accuracy.{key} in {card_path(net.path)}")
     if as_json:
@@ -98,6 +101,9 @@ def evaluate(
         acc, det = result["per_class"][c], result["detection_rate"][c]
         table.add_row(c, str(result["counts"][c]), "-" if acc is None else f"{acc:.3f}", "-" if det is None else f"{det:.3f}")
     table.add_row("all", str(result["n"]), f"{result['accuracy']:.3f}", "")
+    if result.get("steady"):
+        st = result["steady"]
+        table.add_row("steady hand over the table", str(st["n"]), f"{st['accuracy']:.3f}", "")
     Console().print(table)
 
 

@@ -251,3 +251,18 @@ def test_no_feed_idles_and_stops_quickly(tmp_path):
     finally:
         stopped_in = h.stop()
     assert h.proc.returncode == 0 and stopped_in < 2.0 and h.depth == []
+
+
+def test_the_bundled_recording_plays_every_frame_at_30_fps():
+    bundled = Path(__file__).resolve().parents[1] / "data" / "hold-pinch-side.mcap"
+    with open_feed(bundled) as reader:
+        stamps = [i.message.stamp_ns for i in reader if isinstance(i.message, DepthFrame)]
+    h = Harness(bundled)
+    try:
+        h.wait_state(lambda s: s.state == "finished", timeout=30)
+        assert wait_for(lambda: len(h.depth) >= len(stamps), 2)
+    finally:
+        h.stop()
+    assert [m.stamp_ns for _, m in h.depth] == stamps and len(stamps) == 30
+    arrivals = np.array([t for t, _ in h.depth])
+    assert (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) == pytest.approx(30.0, rel=0.15)

@@ -49,7 +49,7 @@ def test_demo_on_the_bundled_recording(tmp_path, cell, monkeypatch):
     assert f"http://127.0.0.1:{settings.panel.port}/#token=" in text
     assert str(rrd) in text
     assert "alive: " + ", ".join(sorted(SERVICES)) in text, text[:2000]
-    assert "feed playing" in text and "feed finished" in text
+    assert "feed finished" in text  # (a 1 s recording may start and end between two status lines)
     assert [r["method"] for r in summary["trials"]["table"]] == ["ours", "simple", "handpose"]
     assert "trials (Table I columns, this run)" in text
     agree = summary["agreement"]

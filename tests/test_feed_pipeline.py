@@ -46,14 +46,18 @@ def test_replay_and_classifier_on_the_bundled_recording(cell):
     replay = None
     try:
         assert wait_for(lambda: "classifier" in bus.alive(timeout=0.3), 30)
-        replay = _start("camera_replay", cell, p_rep, [p_cls], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__START_DELAY_S="1.5")
+        # half speed: the classifier keeps only the newest frame, and a loaded CI machine must not
+        # make it skip any (the rate itself is checked against the replay's own schedule)
+        replay = _start(
+            "camera_replay", cell, p_rep, [p_cls], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__START_DELAY_S="1.5", HANDOVER_REPLAY__SPEED="0.5"
+        )
         assert wait_for(lambda: status.get("camera_replay") is not None and status["camera_replay"].state == "finished", 60)
         assert wait_for(lambda: len(estimates) >= len(truth), 10)
 
-        # the replay: every frame, at the recorded 30 fps (loosely: CI shares two cores)
+        # the replay: every frame, at half the recorded 30 fps (loosely: CI shares two cores)
         assert sorted(s for _, s in depth_at) == sorted(truth)
         t = np.array([a for a, _ in depth_at])
-        assert abs((len(t) - 1) / (t[-1] - t[0]) - 30.0) < 4.5
+        assert abs((len(t) - 1) / (t[-1] - t[0]) - 15.0) < 2.5
 
         # the classifier: an estimate for every frame; labels match the truth on >= 90 %
         right = [estimates[s]["right"] for s in sorted(truth)]

@@ -15,6 +15,10 @@ import numpy as np
 from shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES
 
 _HOLDING = np.array([c in HOLDING_CLASSES for c in GRASP_CLASSES])
+STEADY_SPEED = 0.05
+"""m/s: slower than this, the hand counts as steady (sway is ~2 cm/s, presenting ~0.5 m/s)."""
+OVER_TABLE_Z = 0.05
+"""m above the table top (panda_link0 z = 0)."""
 
 
 def score(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -100,18 +104,22 @@ def evaluate_feed(model, feed_path: Path) -> dict:
     """Run the service's own core over a labelled feed and score it against /handover/truth.
 
     Frames are grouped by stamp (depth, body and truth of one frame share it). A hand counts
-    when the truth names it; hands the core could not classify are reported, not scored.
+    when the truth names it; hands the core could not classify are reported, not scored. As in
+    the paper, a recording is labelled with its grasp throughout, including the hand's travel
+    from the side; ``steady`` scores the frames where the true hand is still (under
+    STEADY_SPEED) and over the table: the frames the executive acts on.
     """
     from services.classifier.core import Classifier
     from shared.feed import open_feed
     from shared.messages import BodyFrame, CameraInfo, DepthFrame, Truth
 
     core = Classifier(model)
-    preds, truths = [], []
+    preds, truths, steady = [], [], []
     statuses: dict[str, int] = {}
     info = None
     group: dict[type, object] = {}
     stamp = None
+    last_pos: dict[str, tuple[int, np.ndarray]] = {}
 
     def flush() -> None:
         depth, body, truth = group.get(DepthFrame), group.get(BodyFrame), group.get(Truth)
@@ -122,9 +130,14 @@ def evaluate_feed(model, feed_path: Path) -> dict:
             est = by_side.get(hand.side)
             status = est.status if est else "no_hand"
             statuses[status] = statuses.get(status, 0) + 1
+            pos = np.asarray(hand.hand_position)
+            prev = last_pos.get(hand.side)
+            last_pos[hand.side] = (truth.stamp_ns, pos)
             if est is not None and est.status == "ok":
                 preds.append(GRASP_CLASSES.index(est.label))
                 truths.append(GRASP_CLASSES.index(hand.label))
+                speed = None if prev is None else np.linalg.norm(pos - prev[1]) / max((truth.stamp_ns - prev[0]) / 1e9, 1e-6)
+                steady.append(speed is not None and speed < STEADY_SPEED and pos[2] > OVER_TABLE_Z)
 
     with open_feed(feed_path) as reader:
         for item in reader:
@@ -137,7 +150,9 @@ def evaluate_feed(model, feed_path: Path) -> dict:
                 group, stamp = {}, msg.stamp_ns
             group[type(msg)] = msg
         flush()
-    result = score(np.asarray(preds, np.int64), np.asarray(truths, np.int64))
+    preds, truths, steady = np.asarray(preds, np.int64), np.asarray(truths, np.int64), np.asarray(steady, bool)
+    result = score(preds, truths)
     result["source"] = {"feed": str(feed_path)}
     result["hand_status"] = statuses
+    result["steady"] = score(preds[steady], truths[steady]) if steady.any() else None
     return result

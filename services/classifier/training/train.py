@@ -88,6 +88,14 @@ def split_by_subject(subjects: np.ndarray, val_subjects: list[int] | None) -> tu
     return np.flatnonzero(~is_val), np.flatnonzero(is_val), val
 
 
+def data_parameters(manifest: dict) -> dict:
+    """What made the dataset, for the model card."""
+    keys = ("format", "version", "seed", "per_class", "views_per_take", "n_points", "crop_radius", "depth_mode", "samples_total")
+    out = {k: manifest[k] for k in keys if k in manifest}
+    out["subjects"] = [s.get("index") for s in manifest.get("subjects", [])]
+    return out
+
+
 def plot_curves(history: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -206,7 +214,7 @@ def train(
                 "elapsed_s": time.monotonic() - t_start,
             }
         )
-        state = {"model": model.state_dict(), "epoch": epoch, "val_acc": val_acc, "val_subjects": val_ids, "data": str(data_dir), "manifest_parameters": manifest.get("parameters", {})}
+        state = {"model": model.state_dict(), "epoch": epoch, "val_acc": val_acc, "val_subjects": val_ids, "data": str(data_dir), "manifest_parameters": data_parameters(manifest)}
         torch.save(state, out / "last.pt")
         if val_acc > best:
             best = val_acc
