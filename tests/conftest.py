@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import random
 import socket
+import subprocess
+import sys
 import uuid
 
 import pytest
@@ -15,6 +19,39 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_port_block(n: int) -> int:
+    """A base port with ``n`` consecutive free loopback ports from it."""
+    for _ in range(200):
+        base = random.randint(20000, 60000)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket()
+                s.bind(("127.0.0.1", base + i))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port block")
+
+
+def start_service(name: str, cell: str, listen: int, connect: list[int] = (), capture: bool = False, **env) -> subprocess.Popen:
+    """``python -m services.<name>`` on explicit loopback endpoints, with extra HANDOVER_ env."""
+    e = dict(
+        os.environ,
+        HANDOVER_CELL=cell,
+        HANDOVER_HEARTBEAT_S="0.3",
+        HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{listen}"]',
+        HANDOVER_BUS__CONNECT="[" + ",".join(f'"tcp/127.0.0.1:{p}"' for p in connect) + "]",
+    )
+    e.update(env)
+    pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) if capture else {}
+    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=e, **pipes)
 
 
 def loopback_settings(listen: int | None = None, connect: list[int] = (), cell: str = "cell0", **kw) -> Settings:

@@ -6,9 +6,7 @@ saves the screenshot shown in the README (docs/panel.png)."""
 from __future__ import annotations
 
 import os
-import random
 import shutil
-import socket
 import threading
 import time
 from pathlib import Path
@@ -20,6 +18,7 @@ from services.launcher import Launcher
 from shared.bus import wait_for
 from shared.settings import LauncherSettings, Settings
 from shared.topics import SERVICES
+from tests.conftest import free_port_block
 
 CHROMIUM = "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,31 +29,15 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-component-update", "--disable-sync"]
 
 
-def _free_range(n: int) -> int:
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 @pytest.fixture
 def running_system(cell, monkeypatch):
-    http_port = _free_range(1)
+    http_port = free_port_block(1)
     for k, v in {"HANDOVER_REPLAY__FILE": str(FEED), "HANDOVER_REPLAY__LOOP": "true", "HANDOVER_REPLAY__START_DELAY_S": "1.0",
                  "HANDOVER_PANEL__TOKEN": TOKEN, "HANDOVER_PANEL__PORT": str(http_port), "HANDOVER_TELEMETRY__SINK": "off"}.items():
         monkeypatch.setenv(k, v)
-    launcher = Launcher(Settings(cell=cell, launcher=LauncherSettings(base_port=_free_range(len(SERVICES)))))
+    launcher = Launcher(Settings(cell=cell, launcher=LauncherSettings(base_port=free_port_block(len(SERVICES)))))
     stop = threading.Event()
     runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
     runner.start()

@@ -5,8 +5,6 @@ service."""
 from __future__ import annotations
 
 import io
-import random
-import socket
 import threading
 
 from rich.console import Console
@@ -14,30 +12,15 @@ from rich.console import Console
 from services.demo import BUNDLED, run_demo
 from shared.settings import LauncherSettings, PanelSettings, Settings
 from shared.topics import SERVICES
+from tests.conftest import free_port_block
 
 
-def _free_range(n: int) -> int:
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 def test_demo_on_the_bundled_recording(tmp_path, cell, monkeypatch):
     monkeypatch.setenv("HANDOVER_REPLAY__START_DELAY_S", "1.0")
-    settings = Settings(cell=cell, launcher=LauncherSettings(base_port=_free_range(len(SERVICES))),
-                        panel=PanelSettings(port=_free_range(1)))
+    settings = Settings(cell=cell, launcher=LauncherSettings(base_port=free_port_block(len(SERVICES))),
+                        panel=PanelSettings(port=free_port_block(1)))
     out = io.StringIO()
     console = Console(file=out, width=200, force_terminal=False)
     rrd = tmp_path / "demo.rrd"

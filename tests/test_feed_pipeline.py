@@ -1,9 +1,6 @@
 """The bundled recording through real processes: camera_replay -> classifier over loopback Zenoh."""
 
-import os
 import signal
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -13,21 +10,11 @@ from shared import topics
 from shared.bus import Bus, wait_for
 from shared.feed import open_feed
 from shared.messages import Truth
-from tests.conftest import free_port, loopback_settings
+from tests.conftest import free_port, loopback_settings, start_service
 
 FEED = DEFAULT_MODEL.parents[1] / "data" / "hold-pinch-side.mcap"
 
 
-def _start(name: str, cell: str, listen: int, connect: list[int], **env) -> subprocess.Popen:
-    e = dict(
-        os.environ,
-        HANDOVER_CELL=cell,
-        HANDOVER_HEARTBEAT_S="0.3",
-        HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{listen}"]',
-        HANDOVER_BUS__CONNECT="[" + ",".join(f'"tcp/127.0.0.1:{p}"' for p in connect) + "]",
-        **env,
-    )
-    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=e)
 
 
 def test_replay_and_classifier_on_the_bundled_recording(cell):
@@ -37,7 +24,7 @@ def test_replay_and_classifier_on_the_bundled_recording(cell):
             if isinstance(item.message, Truth):
                 truth[item.message.stamp_ns] = {h.side: h.label for h in item.message.hands}
     p_rep, p_cls = free_port(), free_port()
-    classifier = _start("classifier", cell, p_cls, [p_rep])
+    classifier = start_service("classifier", cell, p_cls, [p_rep])
     bus = Bus(loopback_settings(connect=[p_rep, p_cls], cell=cell), "test")
     depth_at, estimates, status = [], {}, {}
     bus.subscribe(topics.DEPTH, lambda m: depth_at.append((time.monotonic(), m.stamp_ns)))
@@ -48,7 +35,7 @@ def test_replay_and_classifier_on_the_bundled_recording(cell):
         assert wait_for(lambda: "classifier" in bus.alive(timeout=0.3), 30)
         # half speed: the classifier keeps only the newest frame, and a loaded CI machine must not
         # make it skip any (the rate itself is checked against the replay's own schedule)
-        replay = _start(
+        replay = start_service(
             "camera_replay", cell, p_rep, [p_cls], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__START_DELAY_S="1.5", HANDOVER_REPLAY__SPEED="0.5"
         )
         assert wait_for(lambda: status.get("camera_replay") is not None and status["camera_replay"].state == "finished", 60)

@@ -1,9 +1,7 @@
 """`handover up` end to end: six processes, a crash restarted, a clean stop with no orphans."""
 
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,25 +13,9 @@ from shared import topics
 from shared.bus import Bus, wait_for
 from shared.settings import BusSettings, Settings
 from shared.topics import SERVICES
+from tests.conftest import free_port_block
 
 
-def free_port_block(n: int) -> int:
-    """A base port with ``n`` consecutive free ports above it."""
-    for _ in range(50):
-        base = random.randint(20000, 60000)
-        try:
-            socks = []
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
 
 
 def test_up_restarts_a_killed_service_and_stops_everything(cell, tmp_path):

@@ -4,10 +4,7 @@ HTTP and on the bus, a clean stop with a stream open, and the estop latency benc
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -18,22 +15,12 @@ from services.classifier.model import DEFAULT_MODEL
 from services.panel.bench import estop_latency
 from shared import topics
 from shared.bus import Bus, wait_for
-from tests.conftest import free_port, loopback_settings
+from tests.conftest import free_port, loopback_settings, start_service
 
 FEED = DEFAULT_MODEL.parents[1] / "data" / "hold-pinch-side.mcap"
 TOKEN = "process-token"
 
 
-def start(name: str, cell: str, listen: int, connect: list[int], **env) -> subprocess.Popen:
-    e = dict(
-        os.environ,
-        HANDOVER_CELL=cell,
-        HANDOVER_HEARTBEAT_S="0.3",
-        HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{listen}"]',
-        HANDOVER_BUS__CONNECT="[" + ",".join(f'"tcp/127.0.0.1:{p}"' for p in connect) + "]",
-        **env,
-    )
-    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def read_events(url: str, n: int, timeout: float) -> list[tuple[str, dict]]:
@@ -58,9 +45,9 @@ def read_events(url: str, n: int, timeout: float) -> list[tuple[str, dict]]:
 @pytest.fixture
 def system(cell):
     p_panel, p_rep, http_port = free_port(), free_port(), free_port()
-    panel = start("panel", cell, p_panel, [p_rep], HANDOVER_PANEL__PORT=str(http_port), HANDOVER_PANEL__TOKEN=TOKEN,
+    panel = start_service("panel", cell, p_panel, [p_rep], HANDOVER_PANEL__PORT=str(http_port), HANDOVER_PANEL__TOKEN=TOKEN,
                   HANDOVER_PANEL__REQUIRED='["camera_replay"]', HANDOVER_PANEL__EVENTS_PERIOD_S="0.1")
-    replay = start("camera_replay", cell, p_rep, [p_panel], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__LOOP="true",
+    replay = start_service("camera_replay", cell, p_rep, [p_panel], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__LOOP="true",
                    HANDOVER_REPLAY__START_DELAY_S="0.5")
     base = f"http://127.0.0.1:{http_port}"
 
@@ -145,7 +132,7 @@ def test_stops_within_2_s_with_a_stream_open(system):
 
 def test_generated_token_is_printed(cell):
     port, http_port = free_port(), free_port()
-    p = start("panel", cell, port, [], HANDOVER_PANEL__PORT=str(http_port))
+    p = start_service("panel", cell, port, [], capture=True, HANDOVER_PANEL__PORT=str(http_port))
     try:
         line = p.stdout.readline()
         assert line.startswith("panel token (HANDOVER_PANEL__TOKEN): ")

@@ -1,6 +1,5 @@
 """Each service as a real process: liveliness token, heartbeat, flags, clean stop in < 2 s."""
 
-import os
 import signal
 import subprocess
 import sys
@@ -12,18 +11,15 @@ from shared import topics
 from shared.bus import Bus, wait_for
 from shared.settings import setting_paths
 from shared.topics import SERVICES
-from tests.conftest import free_port, loopback_settings
+from tests.conftest import free_port, loopback_settings, start_service
 
 
-def start_service(name: str, port: int, cell: str) -> subprocess.Popen:
-    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{port}"]', HANDOVER_HEARTBEAT_S="0.2")
-    return subprocess.Popen([sys.executable, "-m", f"services.{name}"], env=env, stderr=subprocess.PIPE, text=True)
 
 
 @pytest.mark.parametrize("name", SERVICES)
 def test_service_is_alive_beats_and_stops_on_sigterm(name, cell):
     port = free_port()
-    proc = start_service(name, port, cell)
+    proc = start_service(name, cell, port, capture=True, HANDOVER_HEARTBEAT_S="0.2")
     bus = Bus(loopback_settings(connect=[port], cell=cell), "test")
     try:
         beats = []
@@ -46,7 +42,7 @@ def test_service_is_alive_beats_and_stops_on_sigterm(name, cell):
 
 def test_sigint_stops_a_service_too(cell):
     port = free_port()
-    proc = start_service("planner", port, cell)
+    proc = start_service("planner", cell, port, capture=True)
     bus = Bus(loopback_settings(connect=[port], cell=cell), "test")
     try:
         assert wait_for(lambda: "planner" in bus.alive(timeout=0.3), 15)
