@@ -266,9 +266,14 @@ def run(
         print(json.dumps({"feed": str(feed), "method": method, "trials": records}))
         return
     table = Table(title=f"trials on {feed.name} ({method})")
-    cols = ("trial_id", "outcome", "planning_success_rate", "grasp_success_rate", "action_execution_s", "total_execution_s", "trial_duration_s", "replans", "backoffs", "hand_contacts")
+    labels = {
+        "trial_id": "trial", "outcome": "outcome", "planning_success_rate": "plan ok", "grasp_success_rate": "grasp ok",
+        "action_execution_s": "action s", "total_execution_s": "total s", "trial_duration_s": "trial s",
+        "replans": "replans", "backoffs": "back-offs", "hand_contacts": "contacts",
+    }
+    cols = tuple(labels)
     for c in cols:
-        table.add_column(c.replace("_", " "))
+        table.add_column(labels[c], no_wrap=True)
     for r in records:
         table.add_row(*["-" if r.get(c) is None else (f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c])) for c in cols])
     console.print(table)
