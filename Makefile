@@ -30,8 +30,9 @@ system-deps:
 test: setup system-deps
 	$(PY) -m pytest
 
+# A whole handover: the scenario is recorded into the cache on first use (seconds), then replayed.
 demo: setup
-	$(VENV)/bin/handover demo
+	$(VENV)/bin/handover demo --scenario present-on-open-palm
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info
