@@ -29,11 +29,15 @@ services:
     command: ["python", "-m", "services.camera_replay"]
     environment:
       <<: *handover-env
+      HANDOVER_REPLAY__FILE: ${HANDOVER_REPLAY__FILE:-/app/data/hold-pinch-side.mcap}
       HANDOVER_REPLAY__LOOP: "true"
 
   classifier:
     <<: *handover
     command: ["python", "-m", "services.classifier"]
+    environment:
+      <<: *handover-env
+      HANDOVER_CLASSIFIER__MODEL: /app/models/grasp_pointnet2.onnx
 
   planner:
     <<: *handover

@@ -99,3 +99,19 @@ def test_dockerfile_builds_the_project_image():
     assert "pip install ." in install and "[train" not in install  # the services need no torch
     cmd = next(ln for ln in lines if ln.startswith("CMD"))
     assert '"handover"' in cmd and "handover" in _scripts()
+
+
+def test_files_the_containers_are_pointed_at_are_in_the_image(compose):
+    copied = {ln.split()[1] for ln in (ROOT / "Dockerfile").read_text().splitlines() if ln.startswith("COPY")}
+    for name, svc in compose["services"].items():
+        for key, value in (svc.get("environment") or {}).items():
+            if isinstance(value, str) and value.startswith("/app/"):
+                rel = value.removeprefix("/app/")
+                assert rel.split("/")[0] in copied, f"{name}: {key}={value}, but the Dockerfile does not copy {rel.split('/')[0]}"
+                assert (ROOT / rel).is_file(), f"{name}: {key}={value} does not exist in the repository"
+
+
+def test_the_panel_page_ships_with_the_package():
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    assert "static/*" in cfg["services.panel"]
+    assert (ROOT / "services" / "panel" / "static" / "index.html").is_file()

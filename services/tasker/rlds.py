@@ -18,20 +18,23 @@ Nothing here knows about handovers: the operators live in ``operators.py``.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
 
-class Cond:
+class Cond(ABC):
     """A boolean expression over named predicates."""
 
+    @abstractmethod
     def __call__(self, state: Mapping[str, bool]) -> bool:
-        raise NotImplementedError
+        """The expression's value in ``state``."""
 
+    @abstractmethod
     def names(self) -> set[str]:
-        raise NotImplementedError
+        """The predicates it reads."""
 
     def __and__(self, other: Cond) -> Cond:
         return And((self, other))
