@@ -170,16 +170,7 @@ def run_demo(
         env.update(HANDOVER_TELEMETRY__SINK="grpc", HANDOVER_TELEMETRY__URL=proxy.url, HANDOVER_TELEMETRY__RECORDING_ID=rid,
                    HANDOVER_TELEMETRY__APPLICATION_ID=settings.telemetry.application_id,
                    HANDOVER_TELEMETRY__VIEWER_URL=proxy.url)
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)  # the launcher hands its environment to every child
-    try:
-        launcher = Launcher(settings)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    launcher = Launcher(settings, env=env)
     runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
     runner.start()
     console.print(f"[bold]handover demo[/]: replaying {path}")
@@ -203,7 +194,7 @@ def run_demo(
                 console.print(f"rerun: recording {rid} -> {rrd}  (live: rerun --connect {proxy.url})")
             finished_at = None
             trials_at_end = None
-            settle = settle_s if settle_s is not None else settings.tasker.hand_gone_s + 3.0 if hasattr(settings, "tasker") else 5.0
+            settle = settle_s if settle_s is not None else settings.tasker.hand_gone_s + 3.0
             while not stop.wait(1.0):
                 status = _get(http, "/api/status")
                 if status is None:

@@ -63,7 +63,12 @@ class Child:
 class Launcher:
     """Starts, supervises and stops the service processes of one cell."""
 
-    def __init__(self, settings: Settings, services: tuple[str, ...] = SERVICES, python: str = sys.executable):
+    def __init__(
+        self, settings: Settings, services: tuple[str, ...] = SERVICES, python: str = sys.executable, env: dict[str, str] | None = None
+    ):
+        """``env``: extra variables for every child, on top of this process's environment; a
+        whole section (``HANDOVER_TASKER`` as JSON) replaces that section's piecewise variables
+        (``HANDOVER_TASKER__*``), which would otherwise fight it."""
         unknown = set(services) - set(SERVICES)
         if unknown:
             raise ValueError(f"unknown services {sorted(unknown)}; expected some of {', '.join(SERVICES)}")
@@ -73,8 +78,10 @@ class Launcher:
         self.children: dict[str, Child] = {}
         self._stopping = threading.Event()
         self._lock = threading.Lock()
+        extra = dict(env or {})
         for name in services:
-            env = dict(os.environ)
+            env = {k: v for k, v in os.environ.items() if not any(k.startswith(x + "__") for x in extra)}
+            env.update(extra)
             env.update(
                 HANDOVER_CELL=settings.cell,
                 HANDOVER_BUS__MODE="peer",

@@ -71,13 +71,8 @@ def run_feed(feed: Path, method: str = "ours", settings: Settings | None = None,
     say = progress or (lambda line: None)
     stop = stop or threading.Event()
     extra = child_settings(settings, feed, method)
-    loop = Launcher(settings, LOOP_SERVICES)
-    replay = Launcher(settings, (REPLAY,))
-    for launcher in (loop, replay):
-        for child in launcher.children.values():
-            for key in [k for k in child.env if k.startswith(tuple(f"{k}__" for k in extra))]:
-                del child.env[key]  # a section set piecewise in this shell would fight the JSON one
-            child.env.update(extra)
+    loop = Launcher(settings, LOOP_SERVICES, env=extra)
+    replay = Launcher(settings, (REPLAY,), env=extra)
     records: list[TrialRecord] = []
     last: dict[str, TaskerState | None] = {"state": None}
     stop_loop, stop_replay = threading.Event(), threading.Event()
