@@ -6,8 +6,8 @@ gets from the real tracker. The Azure Kinect Body Tracking SDK reports a few mil
 frame-to-frame jitter on well-seen joints, more with distance, and now and then places a hand
 several centimetres off (a hand against the body or holding an object confuses it), often for
 several frames in a row. Its confidence levels are NONE (out of view), LOW (predicted,
-occluded) and MEDIUM (observed); HIGH is defined by the SDK but reserved ("placeholder for
-future SDK improvements"), so this tracker, like the SDK today, reports at most MEDIUM.
+occluded) and MEDIUM (observed); HIGH is defined by the SDK but reserved for future SDK
+versions, so this tracker, like the SDK today, reports at most MEDIUM.
 
 Orientations: the SDK gives each joint its own axis convention; this tracker reports the hand
 joints (WRIST, HAND, HANDTIP, THUMB) in the project's wrist frame (see ``shared.taxonomy``),
