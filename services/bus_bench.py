@@ -14,7 +14,6 @@ Phases per payload: warm-up, then latency (paced, so queues stay empty), then th
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -23,7 +22,7 @@ import time
 import numpy as np
 
 from shared import topics
-from shared.bus import Bus, wait_for
+from shared.bus import Bus, free_port, wait_for
 from shared.codec import encode
 from shared.messages import Control, DepthFrame, TaskerState
 from shared.settings import BusSettings, Settings
@@ -32,12 +31,6 @@ BENCH_CELL = "busbench"
 RECEIVER = "bus_bench_receiver"
 WARMUP = "warmup"
 
-
-def free_port() -> int:
-    """A TCP port on loopback that nobody listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bench_settings(listen: list[str], connect: list[str]) -> Settings:

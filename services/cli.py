@@ -92,14 +92,12 @@ def up(
 
 
 def _status_rows(settings: Settings, wait_s: float) -> list[dict]:
-    from services.launcher import endpoints
+    from services.launcher import endpoints, joining
     from shared.bus import Bus
     from shared.health import HealthMonitor
 
     if not settings.bus.connect:
-        settings = settings.model_copy(
-            update={"bus": settings.bus.model_copy(update={"connect": list(endpoints(settings.launcher.base_port).values())})}
-        )
+        settings = joining(settings, endpoints(settings.launcher.base_port).values())
     with Bus(settings, "status-cli") as bus:
         monitor = HealthMonitor(bus)
         time.sleep(wait_s)

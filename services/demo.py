@@ -32,9 +32,9 @@ import httpx
 from rich.console import Console
 from rich.table import Table
 
-from services.launcher import Launcher
+from services.launcher import Launcher, joining
 from shared import topics
-from shared.bus import Bus, wait_for
+from shared.bus import Bus, free_port, wait_for
 from shared.health import HealthMonitor
 from shared.settings import Settings
 from shared.taxonomy import GRASP_CLASSES
@@ -74,12 +74,6 @@ def _port_free(port: int, host: str = "127.0.0.1") -> bool:
         except OSError:
             return False
     return True
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class RerunProxy:
@@ -148,7 +142,7 @@ def run_demo(
     path = _feed_path(scenario, feed, seed, console).resolve()
     rid = f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
     token = settings.panel.token or uuid.uuid4().hex
-    port = settings.panel.port if _port_free(settings.panel.port, settings.panel.host) else _free_port()
+    port = settings.panel.port if _port_free(settings.panel.port, settings.panel.host) else free_port()
     host = settings.panel.host if settings.panel.host not in ("0.0.0.0", "::") else "127.0.0.1"
     panel_url = f"http://{host}:{port}/"
     env = {
@@ -164,7 +158,7 @@ def run_demo(
         from shared.world.episodes import cache_dir
 
         rrd = (rrd or cache_dir() / "runs" / f"{rid}.rrd").resolve()
-        proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), _free_port())
+        proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), free_port())
         if not proxy.ready():
             raise RuntimeError("the rerun gRPC proxy did not start")
         env.update(HANDOVER_TELEMETRY__SINK="grpc", HANDOVER_TELEMETRY__URL=proxy.url, HANDOVER_TELEMETRY__RECORDING_ID=rid,
@@ -174,7 +168,7 @@ def run_demo(
     runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True)
     runner.start()
     console.print(f"[bold]handover demo[/]: replaying {path}")
-    watch = settings.model_copy(update={"bus": settings.bus.model_copy(update={"connect": list(launcher.endpoints.values())})})
+    watch = joining(settings, launcher.endpoints.values())
     truth: dict[int, dict[str, str]] = {}
     seen: dict[int, dict[str, str]] = defaultdict(dict)
     summary: dict = {"feed": str(path), "panel_url": panel_url, "rrd": str(rrd) if telemetry else None, "recording_id": rid if telemetry else None}

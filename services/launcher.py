@@ -37,6 +37,11 @@ def endpoints(base_port: int, services: tuple[str, ...] = SERVICES, host: str = 
     return {name: f"tcp/{host}:{base_port + i}" for i, name in enumerate(services)}
 
 
+def joining(settings: Settings, peers) -> Settings:
+    """Settings for one more peer (a CLI, a watcher) that connects to ``peers`` and listens nowhere."""
+    return settings.model_copy(update={"bus": settings.bus.model_copy(update={"connect": list(peers), "listen": []})})
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)

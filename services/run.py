@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from services.launcher import Launcher
+from services.launcher import Launcher, joining
 from shared import topics
 from shared.bus import Bus, wait_for
 from shared.feed import open_feed
@@ -78,7 +78,7 @@ def run_feed(feed: Path, method: str = "ours", settings: Settings | None = None,
     stop_loop, stop_replay = threading.Event(), threading.Event()
     runners = [threading.Thread(target=loop.run, args=(stop_loop,), daemon=True)]
     peers = [ep for name, ep in loop.endpoints.items() if name in LOOP_SERVICES + (REPLAY,)]
-    watch = settings.model_copy(update={"bus": settings.bus.model_copy(update={"connect": peers, "listen": []})})
+    watch = joining(settings, peers)
     try:
         runners[0].start()
         with Bus(watch, "run-cli") as bus:

@@ -29,6 +29,10 @@ Joint = IntEnum("Joint", {name: i for i, name in enumerate(JOINTS)})
 """The 32 joints as an enum, by index (``Joint.HAND_RIGHT == 15``)."""
 
 
+CONFIDENCE_NONE, CONFIDENCE_LOW, CONFIDENCE_MEDIUM, CONFIDENCE_HIGH = 0, 1, 2, 3
+"""The SDK's joint confidence levels: out of view, predicted (occluded), observed, and HIGH,
+which the SDK defines but reserves for future versions."""
+
 HAND_JOINTS: dict[str, tuple[int, int, int, int]] = {
     "left": (Joint.WRIST_LEFT, Joint.HAND_LEFT, Joint.HANDTIP_LEFT, Joint.THUMB_LEFT),
     "right": (Joint.WRIST_RIGHT, Joint.HAND_RIGHT, Joint.HANDTIP_RIGHT, Joint.THUMB_RIGHT),

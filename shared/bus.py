@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 import threading
 import time
 from collections import Counter
@@ -262,6 +263,13 @@ class Bus:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nobody listens on right now, for an explicit loopback endpoint."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
 
 
 def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.05) -> bool:

@@ -63,6 +63,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from shared.body import CONFIDENCE_MEDIUM
 from shared.messages import JOINT_COUNT, Body, BodyFrame, CameraInfo, DepthFrame, Message, Pose, Truth
 
 # --------------------------------------------------------------------------------------------
@@ -102,7 +103,7 @@ MARKER_LIFETIME_NS = 250_000_000
 """The driver's 0.25 s: a marker outlives a late frame at 5 fps but not a lost body."""
 JOINT_ID_STRIDE = 100
 """``marker.id = body_id * 100 + joint``, as the Azure Kinect ROS driver numbers them."""
-CONFIDENCE_DEFAULT = 2
+CONFIDENCE_DEFAULT = CONFIDENCE_MEDIUM
 """MEDIUM: what a marker without ``confidence=`` in its text (a real driver bag) reads as."""
 _CONFIDENCE_RE = re.compile(r"confidence=(\d+)")
 METADATA_NAME = "handover"
@@ -706,6 +707,17 @@ class FeedItem(NamedTuple):
     message: Message
 
 
+class FeedFrame(NamedTuple):
+    """One camera frame of a feed: the messages that share its stamp, and the camera's info."""
+
+    stamp_ns: int
+    depth: DepthFrame
+    info: CameraInfo | None
+    """The latest camera info at or before this frame."""
+    body: BodyFrame | None
+    truth: Truth | None
+
+
 @dataclass(frozen=True)
 class TopicStats:
     topic: str
@@ -1083,6 +1095,33 @@ class FeedReader:
             raise
         except Exception as exc:  # the file changed under us, or a chunk went bad since open
             raise FeedError(self.path, None, f"read failed ({_short_error(exc)})") from None
+
+    def frames(self) -> Iterator[FeedFrame]:
+        """A pass over the feed frame by frame: each depth frame with the body frame and truth of
+        the same stamp (recorded side by side, in any order) and the latest camera info."""
+        info: CameraInfo | None = None
+        group: dict[type, Message] = {}
+        stamp: int | None = None
+
+        def flush():
+            if DepthFrame in group:
+                return FeedFrame(stamp, group[DepthFrame], info, group.get(BodyFrame), group.get(Truth))
+            return None
+
+        for item in self.items():
+            msg = item.message
+            if isinstance(msg, CameraInfo):
+                info = msg
+                continue
+            if msg.stamp_ns != stamp:
+                done = flush()
+                if done is not None:
+                    yield done
+                group, stamp = {}, msg.stamp_ns
+            group[type(msg)] = msg
+        done = flush()
+        if done is not None:
+            yield done
 
     def close(self) -> None:
         self._file.close()

@@ -11,14 +11,8 @@ import uuid
 
 import pytest
 
-from shared.bus import Bus
+from shared.bus import Bus, free_port  # noqa: F401  (tests import it from here)
 from shared.settings import BusSettings, Settings
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def free_port_block(n: int) -> int:

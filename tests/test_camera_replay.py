@@ -9,7 +9,6 @@ from __future__ import annotations
 import itertools
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,7 +20,7 @@ import numpy as np
 import pytest
 from services.camera_replay.replay import Replay
 from shared import topics
-from shared.bus import Bus, wait_for
+from shared.bus import Bus, free_port, wait_for
 from shared.feed import BODY_TOPIC, FeedWriter, open_feed
 from shared.messages import BodyFrame, CameraInfo, DepthFrame, Truth
 from shared.settings import BusSettings, Settings
@@ -94,12 +93,6 @@ def test_no_truth_topic_without_truth(tmp_path):
 
 # --------------------------------------------------------------------------------------------
 # The shell, as a process on loopback Zenoh
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Harness:

@@ -6,22 +6,16 @@ import pytest
 from services.classifier.core import Classifier
 from services.classifier.model import DEFAULT_MODEL, GraspModel
 from shared.feed import open_feed
-from shared.messages import BodyFrame, CameraInfo, DepthFrame, Truth
+from shared.messages import BodyFrame, DepthFrame, Truth
 
 FEED = DEFAULT_MODEL.parents[1] / "data" / "hold-pinch-side.mcap"
 
 
 @pytest.fixture(scope="module")
 def frames():
-    info, by_stamp = None, {}
     with open_feed(FEED) as reader:
-        for item in reader:
-            m = item.message
-            if isinstance(m, CameraInfo):
-                info = m
-            else:
-                by_stamp.setdefault(m.stamp_ns, {})[type(m)] = m
-    return info, [by_stamp[s] for s in sorted(by_stamp)]
+        seq = list(reader.frames())
+    return seq[-1].info, [{DepthFrame: f.depth, BodyFrame: f.body, Truth: f.truth} for f in seq]
 
 
 @pytest.fixture(scope="module")

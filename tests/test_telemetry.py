@@ -17,7 +17,7 @@ from services.planner.handover_scenes import handover_request
 from shared import topics
 from shared.bus import Bus, wait_for
 from shared.feed import open_feed
-from shared.messages import BodyFrame, CameraInfo, DepthFrame, PlanResult, RobotState, TaskerState
+from shared.messages import PlanResult, RobotState, TaskerState
 from shared.settings import Settings, TelemetrySettings
 from shared.telemetry import approach_cone, open_telemetry
 from tests.conftest import free_port, loopback_settings
@@ -67,17 +67,11 @@ def test_classifier_robot_and_operator_into_a_file(tmp_path):
     settings = Settings(telemetry=TelemetrySettings(sink="file", path=tmp_path / "run-{service}.rrd", recording_id="t-1"))
     tel = open_telemetry(settings, "classifier")
     core = Classifier(GraspModel.load(DEFAULT_MODEL))
-    info = body = None
     n = 0
     with open_feed(FEED) as reader:
-        for item in reader:
-            m = item.message
-            if isinstance(m, CameraInfo):
-                info = m
-            elif isinstance(m, BodyFrame):
-                body = m
-            elif isinstance(m, DepthFrame) and info is not None and body is not None:
-                tel.classified(m, body, info, core.classify(m, body, info), core.radius)
+        for f in reader.frames():
+            if f.info is not None and f.body is not None:
+                tel.classified(f.depth, f.body, f.info, core.classify(f.depth, f.body, f.info), core.radius)
                 n += 1
     assert n >= 20
     tel.robot_state(RobotState(stamp_ns=time.time_ns(), q=(0, -0.78, 0, -2.36, 0, 1.57, 0.78), gripper_width=0.08))

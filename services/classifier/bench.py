@@ -29,20 +29,12 @@ THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 
 
 def _frames(feed: Path):
+    """The feed's camera info and its (depth, body) frames."""
     from shared.feed import open_feed
-    from shared.messages import BodyFrame, CameraInfo, DepthFrame
 
-    info, depth, frames = None, {}, []
     with open_feed(feed) as reader:
-        for item in reader:
-            m = item.message
-            if isinstance(m, CameraInfo):
-                info = m
-            elif isinstance(m, DepthFrame):
-                depth[m.stamp_ns] = m
-            elif isinstance(m, BodyFrame) and m.stamp_ns in depth:
-                frames.append((depth.pop(m.stamp_ns), m))
-    return info, frames
+        frames = [f for f in reader.frames() if f.body is not None and f.info is not None]
+    return frames[-1].info, [(f.depth, f.body) for f in frames]
 
 
 def worker_frames(model_path: str, feed: str, n: int) -> dict:
@@ -120,9 +112,8 @@ def bus_latency(model: Path, feed: Path, n: int = 300, rate_hz: float = 30.0) ->
     (system-wide on Linux); a real classifier service answers; the latency of a frame is the
     time from its publication to the arrival of its last hand's estimate.
     """
-    from services.bus_bench import free_port
     from shared import topics
-    from shared.bus import Bus, wait_for
+    from shared.bus import Bus, free_port, wait_for
     from shared.settings import BusSettings, ClassifierSettings, Settings
 
     info, frames = _frames(feed)

@@ -72,7 +72,7 @@ class Classifier:
             return [GraspEstimate(**base, side=s, status="no_hand", reason="the body tracker sees no body") for s in SIDES]
 
         out: list[GraspEstimate | None] = []
-        pending: list[tuple[int, dict, np.ndarray]] = []  # (slot in out, fields, network cloud)
+        pending: list[tuple[int, dict, np.ndarray, np.ndarray]] = []  # (slot in out, fields, cloud, T_base_wrist)
         for b in body.bodies:
             for side in SIDES:
                 hand_j = HAND_JOINTS[side][1]
@@ -92,20 +92,17 @@ class Classifier:
                 T_base_wrist = T_base_cam @ wrist_frame(b.positions, b.orientations, side)
                 fields.update(n_points=crop.n_valid, hand_position=tuple(float(v) for v in hand_base), hand_pose=matrix_pose(T_base_wrist))
                 out.append(None)
-                pending.append((len(out) - 1, fields, gravity_aligned(crop.sample, R)))
+                pending.append((len(out) - 1, fields, gravity_aligned(crop.sample, R), T_base_wrist))
 
         if pending:
             logits = self.model.logits(network_inputs(np.stack([p[2] for p in pending])))
             probs = softmax(logits.astype(np.float64))
             ent = entropy(probs)
             ms = (time.perf_counter() - t0) * 1e3
-            for (slot, fields, _), p, h in zip(pending, probs, ent):
+            for (slot, fields, _, T_wrist), p, h in zip(pending, probs, ent):
                 label = GRASP_CLASSES[int(p.argmax())]
                 holding = label in HOLDING_CLASSES
-                grasp = None
-                if holding:
-                    T_wrist = pose_matrix(fields["hand_pose"])
-                    grasp = matrix_pose(canonical_grasp_pose(label, T_wrist, fields["side"]))
+                grasp = matrix_pose(canonical_grasp_pose(label, T_wrist, fields["side"])) if holding else None
                 out[slot] = GraspEstimate(
                     **fields, status="ok", label=label, probabilities=[float(v) for v in p], entropy=float(h),
                     hand_has_obj=holding, grasp_pose=grasp, latency_ms=ms,

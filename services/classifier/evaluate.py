@@ -111,45 +111,29 @@ def evaluate_feed(model, feed_path: Path) -> dict:
     """
     from services.classifier.core import Classifier
     from shared.feed import open_feed
-    from shared.messages import BodyFrame, CameraInfo, DepthFrame, Truth
 
     core = Classifier(model)
     preds, truths, steady = [], [], []
     statuses: dict[str, int] = {}
-    info = None
-    group: dict[type, object] = {}
-    stamp = None
     last_pos: dict[str, tuple[int, np.ndarray]] = {}
-
-    def flush() -> None:
-        depth, body, truth = group.get(DepthFrame), group.get(BodyFrame), group.get(Truth)
-        if depth is None or truth is None or info is None:
-            return
-        by_side = {e.side: e for e in core.classify(depth, body, info) if e.body_id == (body.bodies[0].body_id if body and body.bodies else 0)}
-        for hand in truth.hands:
-            est = by_side.get(hand.side)
-            status = est.status if est else "no_hand"
-            statuses[status] = statuses.get(status, 0) + 1
-            pos = np.asarray(hand.hand_position)
-            prev = last_pos.get(hand.side)
-            last_pos[hand.side] = (truth.stamp_ns, pos)
-            if est is not None and est.status == "ok":
-                preds.append(GRASP_CLASSES.index(est.label))
-                truths.append(GRASP_CLASSES.index(hand.label))
-                speed = None if prev is None else np.linalg.norm(pos - prev[1]) / max((truth.stamp_ns - prev[0]) / 1e9, 1e-6)
-                steady.append(speed is not None and speed < STEADY_SPEED and pos[2] > OVER_TABLE_Z)
-
     with open_feed(feed_path) as reader:
-        for item in reader:
-            msg = item.message
-            if isinstance(msg, CameraInfo):
-                info = msg
+        for f in reader.frames():
+            if f.truth is None or f.info is None:
                 continue
-            if msg.stamp_ns != stamp:
-                flush()
-                group, stamp = {}, msg.stamp_ns
-            group[type(msg)] = msg
-        flush()
+            body_id = f.body.bodies[0].body_id if f.body and f.body.bodies else 0
+            by_side = {e.side: e for e in core.classify(f.depth, f.body, f.info) if e.body_id == body_id}
+            for hand in f.truth.hands:
+                est = by_side.get(hand.side)
+                status = est.status if est else "no_hand"
+                statuses[status] = statuses.get(status, 0) + 1
+                pos = np.asarray(hand.hand_position)
+                prev = last_pos.get(hand.side)
+                last_pos[hand.side] = (f.stamp_ns, pos)
+                if est is not None and est.status == "ok":
+                    preds.append(GRASP_CLASSES.index(est.label))
+                    truths.append(GRASP_CLASSES.index(hand.label))
+                    speed = None if prev is None else np.linalg.norm(pos - prev[1]) / max((f.stamp_ns - prev[0]) / 1e9, 1e-6)
+                    steady.append(speed is not None and speed < STEADY_SPEED and pos[2] > OVER_TABLE_Z)
     preds, truths, steady = np.asarray(preds, np.int64), np.asarray(truths, np.int64), np.asarray(steady, bool)
     result = score(preds, truths)
     result["source"] = {"feed": str(feed_path)}

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,16 +29,10 @@ import httpx
 import numpy as np
 
 from shared import topics
-from shared.bus import Bus, wait_for
+from shared.bus import Bus, free_port, wait_for
 from shared.settings import BusSettings, Settings
 
 TARGET_P99_MS = 50.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _start(name: str, cell: str, listen: int, connect: list[int], **env: str) -> subprocess.Popen:
@@ -70,7 +63,7 @@ def estop_latency(n: int = 100, robot_sim: bool = True, period_s: float = 0.05, 
         raise ValueError("n must be at least 1")
     say = log or (lambda _m: None)
     cell = "bench" + uuid.uuid4().hex[:6]
-    p_panel, p_robot, p_http, p_me = _free_port(), _free_port(), _free_port(), _free_port()
+    p_panel, p_robot, p_http, p_me = free_port(), free_port(), free_port(), free_port()
     token = uuid.uuid4().hex
     procs = [_start("panel", cell, p_panel, [p_robot, p_me], HANDOVER_PANEL__PORT=str(p_http), HANDOVER_PANEL__TOKEN=token,
                     HANDOVER_PANEL__REQUIRED='["robot_sim"]' if robot_sim else "[]")]

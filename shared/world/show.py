@@ -75,25 +75,13 @@ def feed_frame(feed: Path, frame: int, out: Path) -> Path:
     from shared.body import HAND_JOINTS
     from shared.feed import open_feed
     from shared.geometry import pose_matrix
-    from shared.messages import BodyFrame, CameraInfo, DepthFrame, Truth
 
-    got: dict[type, object] = {}
     with open_feed(feed) as reader:
-        count = -1
-        for item in reader:
-            m = item.message
-            if isinstance(m, CameraInfo):
-                got[CameraInfo] = m
-            if isinstance(m, DepthFrame):
-                count += 1
-                if count > frame:
-                    break
-            if count == frame:
-                got[type(m)] = m
-    if DepthFrame not in got:
-        raise ValueError(f"{feed}: has {count + 1} frames, no frame {frame}")
-    depth, info = got[DepthFrame], got[CameraInfo]
-    body, truth = got.get(BodyFrame), got.get(Truth)
+        picked = next((f for k, f in enumerate(reader.frames()) if k == frame), None)
+        count = reader.frame_count
+    if picked is None or picked.info is None:
+        raise ValueError(f"{feed}: has {count} frames, no frame {frame}")
+    depth, info, body, truth = picked.depth, picked.info, picked.body, picked.truth
     labels = {h.side: h.label for h in truth.hands} if truth else {}
     plt = _plt()
     fig = plt.figure(figsize=(12, 6))

@@ -24,12 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.body import HAND_JOINTS, Joint
+from shared.body import CONFIDENCE_LOW, CONFIDENCE_MEDIUM, CONFIDENCE_NONE, HAND_JOINTS, Joint
 from shared.geometry import quat_xyzw
 
-CONFIDENCE_NONE, CONFIDENCE_LOW, CONFIDENCE_MEDIUM, CONFIDENCE_HIGH = 0, 1, 2, 3
-HAND_CHAINS = HAND_JOINTS
-"""The joints that move together when the tracker misplaces a hand."""
 
 
 @dataclass(frozen=True)
@@ -136,7 +133,7 @@ class BodyTracker:
         pos = joints_cam + rng.normal(size=(32, 3)) * sigma[:, None]
         conf = np.full(32, CONFIDENCE_MEDIUM, dtype=np.uint8)
         errors = {}
-        for side, chain in HAND_CHAINS.items():
+        for side, chain in HAND_JOINTS.items():  # a misplaced hand moves its whole chain
             if side not in self._left and rng.random() < m.error_start:
                 self._start(side)
             if side in self._left:
