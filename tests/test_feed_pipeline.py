@@ -23,9 +23,11 @@ def test_replay_and_classifier_on_the_bundled_recording(cell):
         for item in reader:
             if isinstance(item.message, Truth):
                 truth[item.message.stamp_ns] = {h.side: h.label for h in item.message.hands}
-    p_rep, p_cls = free_port(), free_port()
+    p_rep, p_cls, p_test = free_port(), free_port(), free_port()
     classifier = start_service("classifier", cell, p_cls, [p_rep])
-    bus = Bus(loopback_settings(connect=[p_rep, p_cls], cell=cell), "test")
+    # the test listens too, so the replay links to it as it starts (a peer's retries to a port
+    # that is not up yet could otherwise miss the first frames)
+    bus = Bus(loopback_settings(listen=p_test, connect=[p_rep, p_cls], cell=cell), "test")
     depth_at, estimates, status = [], {}, {}
     bus.subscribe(topics.DEPTH, lambda m: depth_at.append((time.monotonic(), m.stamp_ns)))
     bus.subscribe(topics.GRASP, lambda e: estimates.setdefault(e.source_stamp_ns, {}).__setitem__(e.side, e))
@@ -36,7 +38,7 @@ def test_replay_and_classifier_on_the_bundled_recording(cell):
         # half speed: the classifier keeps only the newest frame, and a loaded CI machine must not
         # make it skip any (the rate itself is checked against the replay's own schedule)
         replay = start_service(
-            "camera_replay", cell, p_rep, [p_cls], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__START_DELAY_S="1.5", HANDOVER_REPLAY__SPEED="0.5"
+            "camera_replay", cell, p_rep, [p_cls, p_test], HANDOVER_REPLAY__FILE=str(FEED), HANDOVER_REPLAY__START_DELAY_S="1.5", HANDOVER_REPLAY__SPEED="0.5"
         )
         assert wait_for(lambda: status.get("camera_replay") is not None and status["camera_replay"].state == "finished", 60)
         assert wait_for(lambda: len(estimates) >= len(truth), 10)
