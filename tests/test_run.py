@@ -90,9 +90,12 @@ def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_sti
     ops, robot, status = [], [], {}
     with Bus(watch, "fault-test") as bus:
         bus.subscribe(topics.TASKER_STATE, lambda s: ops.append((time.monotonic(), s.operator)))
-        bus.subscribe(topics.ROBOT_STATE, lambda s: robot.append((time.monotonic(), s.mode)))
+        progress: list[float] = []
+        bus.subscribe(topics.ROBOT_STATE, lambda s: (robot.append((time.monotonic(), s.mode)), progress.append(s.trajectory_progress)))
         bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
-        assert wait_for(lambda: ops and ops[-1][1] == "follow plan", 60), ops[-5:]
+        # kill mid-approach: following the plan with most of the trajectory still to go (a kill in
+        # its last moments would race the trajectory's own end)
+        assert wait_for(lambda: ops and ops[-1][1] == "follow plan" and robot and robot[-1][1] == "executing" and progress[-1] < 0.5, 60), ops[-5:]
         pid = status["classifier"].pid
         t_kill = time.monotonic()
         os.kill(pid, signal.SIGKILL)
