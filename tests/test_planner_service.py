@@ -62,6 +62,7 @@ def test_planner_service_answers_and_refuses(planner_proc):
     errs = [r.err.payload.to_string() for r in bus._session.get(topics.PLAN.key(bus.cell), payload=raw, timeout=10)
             if r.err is not None]
     assert errs and "bad request" in errs[0] and "object_pose" in errs[0], errs
-    assert wait_for(lambda: any(b.detail.get("plan_p50_ms") is not None for b in beats), 5)
+    # the heartbeat that counts all four requests (an earlier one may still be in flight)
+    assert wait_for(lambda: beats and beats[-1].detail.get("requests", 0) >= 4 and beats[-1].detail.get("plan_p50_ms") is not None, 5)
     last = beats[-1].detail
     assert last["requests"] >= 4 and last["bad"] >= 2 and last["plan_p95_ms"] >= last["plan_p50_ms"]
