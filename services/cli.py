@@ -15,6 +15,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from services.cli_bench import bench as bench_command
 from services.cli_classifier import app as classifier_app
 from services.cli_planner import app as planner_app
 from services.cli_world import app as world_app
@@ -36,6 +37,7 @@ app.add_typer(world_app, name="world")
 app.add_typer(planner_app, name="planner")
 panel_app = typer.Typer(help="The operator panel: measure it.", no_args_is_help=True)
 app.add_typer(panel_app, name="panel")
+app.command("bench")(bench_command)
 console = Console()
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]

@@ -101,6 +101,10 @@ class PlannerSettings(BaseModel):
     services/planner for why each default is what it is)."""
 
     standoff_m: float = Field(default=0.10, gt=0, le=0.4, description="standoff distance back along the approach axis")
+    lead_in_m: float = Field(
+        default=0.12, ge=0, le=0.3,
+        description="the path to the standoff ends with this much straight line along the approach axis (0: none); see planner.core",
+    )
     padding_m: float = Field(default=0.005, ge=0, le=0.1, description="added to every obstacle but the block")
     motion_resolution_m: float = Field(
         default=0.01, gt=0, le=0.05, description="most any robot point may move between two collision checks"
@@ -134,6 +138,10 @@ class TaskerSettings(BaseModel):
     stable_ticks: int = Field(default=5, ge=1, le=100, description="ticks a hand must be observed to be stable")
     stable_motion_m: float = Field(default=0.02, gt=0, le=0.5, description="lambda: largest hand motion per tick that is still stable")
     perception_timeout_s: float = Field(default=0.3, gt=0, le=10, description="an estimate older than this counts as no hand")
+    pose_window: int = Field(default=5, ge=1, le=100, description="the block pose is the medoid of this hand's last N estimates")
+    occlusion_hold_s: float = Field(
+        default=1.0, ge=0, le=10, description="a hand seen but not classifiable (occluded) keeps its last classification this long"
+    )
     robot_timeout_s: float = Field(default=0.3, gt=0, le=10, description="a robot state older than this: the robot is not there")
     table_min: tuple[float, float, float] = Field(default=(0.25, -0.5, 0.10), description="hand_over_table volume, panda_link0 min corner")
     table_max: tuple[float, float, float] = Field(default=(0.80, 0.5, 0.70), description="hand_over_table volume, max corner")

@@ -147,6 +147,27 @@ class Planner:
         side = getattr(request, "side", None) or "right"
         return ours_grasp(request.label, T_wrist, T_obj, size, side)
 
+    def _lead_in(self, scene, cand: Candidate) -> np.ndarray | None:
+        """Joint waypoints from the lead-in pose (``lead_in_m`` farther back along the approach
+        axis than the standoff) to the standoff, on the straight line and collision-free, or
+        None when there is no such line (the search then goes to the standoff directly).
+
+        Why: the executive backs off whenever the TCP comes within ``too_close_m`` (20 cm) of a
+        hand outside the approach region, and the standoff itself lies within 20 cm of the
+        palm. A path searched straight to the standoff arrives from any side and crosses that
+        zone outside the region (seen in the closed-loop bench: pinch-side approaches backed
+        off, replanned and backed off again until the trial timed out). Searched to the lead-in
+        instead, the path's last stretch runs inside the approach region, as the paper's
+        "follow plan, then grasp inside the cone" intends."""
+        s = self.settings
+        T_lead = cand.standoff.copy()
+        axis = cand.grasp[:3, 3] - cand.standoff[:3, 3]
+        axis /= max(float(np.linalg.norm(axis)), 1e-9)
+        T_lead[:3, 3] = cand.standoff[:3, 3] - s.lead_in_m * axis
+        out = straight_approach(self.ik, scene, cand.q_standoff, cand.standoff, T_lead, s.approach_step_m,
+                                s.approach_cone_deg, s.motion_resolution_m)
+        return out.path[::-1].copy() if out.ok else None
+
     def _grasp(self, request: PlanRequest, q_start: np.ndarray, deadline: float) -> PlanResult:
         s = self.settings
         base = self.base_grasp(request)
@@ -171,12 +192,15 @@ class Planner:
             if not ap.ok:
                 cand.outcome, cand.detail = "plan_failed", f"approach: {ap.reason}"
                 continue
-            res = self._search(scene.full, q_start, cand.q_standoff, deadline)
+            lead = self._lead_in(scene.full, cand) if s.lead_in_m > 0 else None
+            res = self._search(scene.full, q_start, cand.q_standoff if lead is None else lead[0], deadline)
             if not res.ok:
                 cand.outcome, cand.detail = "plan_failed", res.reason
                 continue
-            chosen, to_standoff, approach = cand, res.path, ap.path
-            cand.detail = "chosen" + (" (straight line)" if res.direct else f" (RRT-Connect, {len(res.path)} waypoints)")
+            path = res.path if lead is None else np.vstack([res.path, lead[1:]])
+            chosen, to_standoff, approach = cand, path, ap.path
+            cand.detail = "chosen" + (" (straight line)" if res.direct else f" (RRT-Connect, {len(res.path)} waypoints)") \
+                + ("" if lead is None else f", then {s.lead_in_m:.2f} m straight in along the approach")
         outcomes = [c.message() for c in cands]
         if chosen is None:
             counts = {}

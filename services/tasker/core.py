@@ -11,7 +11,10 @@ One tick:
 
 1. controls (start, pause, resume, stop, estop, reset, set_method) and plan replies;
 2. perception: per hand, whether a fresh estimate (received within ``perception_timeout_s``)
-   sees it and how far it moved since the last tick; stale perception is no hand at all;
+   sees it and how far it moved since the last tick; stale perception is no hand at all. A hand
+   the tracker still places but the crop cannot classify (too few points, low confidence:
+   the arm reaching in hides it) keeps its last classification for ``occlusion_hold_s``, since
+   otherwise the robot stops in the camera's way and waits for a hand it is itself hiding;
 3. memory upkeep: feasible goals for a block that has since moved more than
    ``goal_tolerance_m`` are dropped; a goal whose block moved, whose trajectory was stopped or
    refused, or whose start the robot has left, is marked invalid;
@@ -67,6 +70,9 @@ STOP_RESEND_S = 0.5
 """Least time between two stop commands while the robot keeps moving."""
 CONTACT_RANGE_M = 0.3
 """Hands farther than this from the TCP are not checked for contact."""
+OCCLUDED = ("too_few_points", "low_confidence")
+"""Estimate statuses of a hand the body tracker still places but the camera does not see well:
+held at its last classification for ``occlusion_hold_s``."""
 TRUTH_TIMEOUT_S = 0.5
 """Truth older than this is not used for contacts."""
 
@@ -196,7 +202,8 @@ class Executive:
         self.note = ""
         self._out: list[Message] = []
         # perception
-        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None} for side in SIDES}
+        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None,
+                              "recent": deque(maxlen=self.s.pose_window)} for side in SIDES}
         self.target: str | None = None
         self.last_presented = -math.inf
         """Last time a holding hand was stable over the table (for Wait's way home)."""
@@ -346,14 +353,31 @@ class Executive:
             fresh = (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status == "ok"
                      and est.hand_position is not None)
             if fresh:
+                tr["ok_at"] = self.now
+            elif (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status in OCCLUDED
+                    and tr["seen"] is not None and self.now - tr.get("ok_at", -math.inf) <= s.occlusion_hold_s):
+                # the tracker still places the hand but the camera cannot see it (the arm is in
+                # the way): it is where it was a moment ago, not gone
+                tr["streak"] += 1
+                tr["motion"] = 0.0
+                observed.append(side)
+                if tr["seen"].hand_has_obj and tr["seen"].hand_pose is not None:
+                    holding.append(side)
+                continue
+            if fresh:
                 pos = np.asarray(est.hand_position, dtype=float)
                 tr["motion"] = float(np.linalg.norm(pos - tr["pos"])) if tr["pos"] is not None and tr["streak"] else math.inf
+                if tr["seen"] is not est:
+                    if tr["seen"] is not None and tr["seen"].label != est.label:
+                        tr["recent"].clear()  # a new grasp: its block sits elsewhere on the wrist
+                    tr["recent"].append(est)
                 tr["pos"], tr["streak"], tr["seen"] = pos, tr["streak"] + 1, est
                 observed.append(side)
                 if est.hand_has_obj and est.hand_pose is not None:
                     holding.append(side)
             else:
                 tr["streak"], tr["motion"], tr["seen"] = 0, math.inf, None
+                tr["recent"].clear()
         # the hand the predicates are about: a holding hand over the table before one that is
         # not (a hand resting at the side may be misread as holding), then any holding hand,
         # then any hand seen; among equals the one already chosen, then the right
@@ -364,9 +388,29 @@ class Executive:
             self.target = pool[0] if pool else self.target
         self.estimate = self._track[self.target]["seen"] if self.target in observed else None
         has = self.estimate is not None and self.target in holding
-        self.T_object = scene.object_pose(self.estimate) if has else None
+        self.T_object = self._steady_object(self.target) if has else None
         if has:
             self.last_holding_hand = self.now
+
+    def _steady_object(self, side: str) -> np.ndarray | None:
+        """The block pose the plans use: of the last ``pose_window`` estimates of this hand, the
+        one whose block position lies nearest all the others (the medoid).
+
+        Why not the latest: the block pose is the class's nominal centre on the tracked wrist,
+        and the body tracker now and then misplaces a hand by several centimetres for a few
+        frames. A plan made for such a frame puts the fingers where the person's fingers are
+        (seen in the closed-loop bench as gripper-hand contacts). The medoid of a short window
+        ignores a misplacement shorter than half the window and, unlike a mean, stays a pose
+        the classifier actually reported."""
+        tr = self._track[side]
+        poses = [T for T in (scene.object_pose(e) for e in tr["recent"]) if T is not None]
+        if not poses:
+            return None
+        if len(poses) < 3:
+            return poses[-1]
+        P = np.array([T[:3, 3] for T in poses])
+        cost = np.linalg.norm(P[:, None] - P[None], axis=2).sum(axis=1)
+        return poses[int(np.argmin(cost))]
 
     def _hands(self) -> list[np.ndarray]:
         """Every hand position perception vouches for now: fresh estimates and body joints."""

@@ -27,6 +27,14 @@ The families, after DESIGN.md's taxonomy table:
 - ``lifting``: back of the hand up; the block pushed up against the palm, all digits wrapped.
 - ``waiting``: an empty open hand offered to receive, palm up or palm forward.
 - ``others``: relaxed, fist, pointing, thumbs-up, hand on hip.
+
+Out-of-taxonomy holding grasps (``sample_untaxonomic_pose``, ``FREEFORM_VARIANTS``) stand in
+for a "freeform" person, who holds the block any way they like (in the paper 23% of freeform
+grasps fell outside the taxonomy): a pinch pointing the block at the robot, a palm rolled
+half-way to sideways, a block cupped in a palm that faces the robot. They reuse a family's
+hand shape and contact solving, so the block still touches and never sinks into the skin, and
+change only the wrist orientation to one outside that family's range; their label is the
+family they borrow from and their variant is ``untaxonomic:<name>``.
 """
 
 from __future__ import annotations
@@ -576,3 +584,90 @@ def sample_pose(label: str, hand: HandModel, side: str, rng: np.random.Generator
             blk = blk.mirrored()
         return HandPose(label, variant, side, ang, blk, _world_from_local(Rw, side))
     raise PoseError(f"no valid {label} pose in {attempts} attempts for subject {hand.subject.index}")
+
+
+# --------------------------------------------------------------------------------------------
+# Out-of-taxonomy holding grasps (the freeform person)
+
+
+def _pinch_front(hand: HandModel, solver: _Solver, rng):
+    """The pinch-bottom hand shape turned so the block sticks out of the fingertips towards
+    the robot: its bulk direction e forward (+x_P, within about 18 deg), the pinch axis
+    (thumb to fingertips) vertical, so the block is pinched top and bottom."""
+    out = _pinch("pinch-bottom", hand, solver, rng)
+    if out is None:
+        return None
+    ang, blk, _, _ = out
+    e_h, a_h = blk.rotation[:, 1], blk.rotation[:, 0]  # a is normal to e by construction
+    target = _heading(_medial("right") * rng.uniform(-10, 10))
+    R0 = _align(e_h, target)
+    a0 = R0 @ a_h
+    # Fingers above the thumb (a up: fingers point up-forward) or below it (a down).
+    up = np.array([0.0, 0.0, 1.0 if rng.random() < 0.6 else -1.0])
+    phi = np.arctan2(target @ np.cross(a0, up), a0 @ up)  # roll about e taking a to +-z
+    Rw = _tilt(_axis_angle(target, phi) @ R0, rng, 8)
+    return ang, blk, Rw
+
+
+def _palm_tilted(hand: HandModel, solver: _Solver, rng):
+    """The on-open-palm hand shape with the palm rolled 45-70 deg about the forearm (towards
+    the thumb or the little finger): neither palm up (on-open-palm, within 20 deg) nor palm
+    sideways. A forearm pitch of up to 15 deg keeps the palm normal 45-71 deg off vertical."""
+    out = _on_open_palm(hand, solver, rng)
+    if out is None:
+        return None
+    ang, blk, _, _ = out
+    roll = rng.choice([-1.0, 1.0]) * rng.uniform(45, 70) * _DEG  # + tips the palm thumbwards
+    pitch = rng.uniform(-15, 15) * _DEG
+    yaw = _medial("right") * rng.uniform(-15, 40) * _DEG
+    # rot_z(yaw) is _frame(_heading(yaw), z up): palm up, fingers at heading yaw; then the
+    # forearm pitches about the world's lateral axis and the hand rolls about its own x.
+    Rw = rot_z(yaw) @ _axis_angle([0.0, 1.0, 0.0], pitch) @ rot_x(roll)
+    return ang, blk, Rw
+
+
+def _cupped_front(hand: HandModel, solver: _Solver, rng):
+    """The lifting hand shape (block against the palm, digits wrapped) with the palm facing
+    the robot (palm normal +x_P within about 25 deg) and the fingers up: the block is held in
+    front of the palm, not under it."""
+    out = _lifting(hand, solver, rng)
+    if out is None:
+        return None
+    ang, blk, _, _ = out
+    az = _medial("right") * rng.uniform(-12, 12)
+    Rw = _tilt(_frame(np.array([0.0, 0.0, 1.0]), _heading(az)), rng, 12)
+    return ang, blk, Rw
+
+
+FREEFORM_VARIANTS = ("pinch-front", "palm-tilted", "cupped-front")
+"""Out-of-taxonomy holding grasps of :func:`sample_untaxonomic_pose`."""
+_FREEFORM = {
+    "pinch-front": ("pinch-bottom", _pinch_front),
+    "palm-tilted": ("on-open-palm", _palm_tilted),
+    "cupped-front": ("lifting", _cupped_front),
+}
+
+
+def sample_untaxonomic_pose(hand: HandModel, side: str, rng: np.random.Generator, variant: str | None = None, attempts: int = 60) -> HandPose:
+    """Draw a hand holding a block in a way outside the five holding families: one of
+    ``FREEFORM_VARIANTS`` (``variant``, or drawn from ``rng`` when None). The hand shape and
+    block contact come from the family named in the pose's ``label`` (the same solver and
+    checks), the wrist orientation is outside that family's range; ``variant`` of the result
+    is ``"untaxonomic:<name>"``. No canonical grasp is promised to be free. Deterministic
+    given ``rng``."""
+    if variant is None:
+        variant = FREEFORM_VARIANTS[int(rng.integers(len(FREEFORM_VARIANTS)))]
+    if variant not in _FREEFORM:
+        raise ValueError(f"unknown freeform variant {variant!r}; expected one of {', '.join(FREEFORM_VARIANTS)}")
+    check_side(side)
+    label, build = _FREEFORM[variant]
+    solver = _Solver(hand)
+    for _ in range(attempts):
+        out = build(hand, solver, rng)
+        if out is None:
+            continue
+        ang, blk, Rw = out
+        if side == "left":
+            blk = blk.mirrored()
+        return HandPose(label, f"untaxonomic:{variant}", side, ang, blk, _world_from_local(Rw, side))
+    raise PoseError(f"no valid untaxonomic {variant} pose in {attempts} attempts for subject {hand.subject.index}")

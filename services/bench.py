@@ -1,0 +1,270 @@
+"""``handover bench``: closed-loop trials in lockstep on a simulated clock (the paper's Table I / II).
+
+Composition only, like the demo: the real cores, called in the order their shells would call
+them, with the simulated clock standing in for the bus and the wall clock. One trial:
+
+    every tick (the executive's 10 Hz, 0.1 s of simulated time):
+      world.update(t, robot state)       the person moves and reacts (shared.world.closed_loop)
+      robot_sim.observe_truth(truth)     the stand-in decides grasps from the truth
+      camera tick (``camera_hz``):       world.track -> BodyFrame, world.depth -> DepthFrame,
+                                         Classifier.classify (onnxruntime) -> GraspEstimates
+      Executive.tick(observation, t)     -> RobotCommands to robot_sim, PlanRequests to
+                                         Planner.plan (the reply arrives at the next tick,
+                                         as it would over the bus: a plan takes ~30 ms, a
+                                         tick 100 ms), TrialRecords
+      robot_sim.step(0.01) x 10          the arm at 100 Hz; after each step the world tests
+                                         the gripper against the hand's skin (contacts)
+
+Why the camera runs slower than the Kinect's 30 fps here: the executive reads only the latest
+estimate each tick, so classifying every 30 fps frame would triple the cost for nothing it
+uses, and rendering plus classifying a frame (~15 ms on this machine) is what bounds the bench's
+speed. ``camera_hz`` (default 5 Hz) is the classifier's cadence on the simulated clock; the
+estimates it makes stay fresh for the executive's ``perception_timeout_s`` (0.3 s), exactly as
+a slower camera's would. The body tracker's error model is rescaled to the same rate.
+
+Outcomes. The tasker's TrialRecord gives the paper's metrics. Beside it every trial gets a
+HandoverSim-style outcome (Chao et al. 2022), judged from the world's side: ``success`` (the
+block released at the drop pose), ``contact`` (any touch of the gripper on the hand),
+``drop`` (the block left the gripper anywhere else) or ``timeout``, whichever came first, with
+the HandoverSim clock of 13 s from the first detection of the hand.
+
+Reproducibility: a trial's person, subject, camera noise and tracker are fixed by
+``(seed, index)``; the planner's sampler is seeded once per worker process and its budgets are
+wall-clock, so two runs agree in distribution, not to the bit.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.classifier.core import Classifier
+from services.classifier.model import GraspModel
+from services.planner.core import Q_DROP, Planner
+from services.robot_sim.core import RobotSim
+from services.tasker.core import Executive, Observation, PlanReply, Seen
+from shared.messages import PlanRequest, RobotCommand, TrialRecord
+from shared.panda import tcp_pose
+from shared.settings import Settings
+from shared.world.closed_loop import CONDITIONS, ClosedLoopWorld
+
+METHODS = ("ours", "simple", "handpose")
+TICK_S = 0.1
+ROBOT_STEPS = 10
+CONTACT_EVERY = 5
+"""Contacts are tested every fifth robot step (20 Hz): on the approach and while the fingers
+close (about 0.1 m/s) the gripper moves 5 mm between tests, and a touch lasts longer."""
+HANDOVERSIM_TIMEOUT_S = 13.0
+"""HandoverSim's time limit for a handover."""
+DROP_TOLERANCE_M = 0.05
+"""A block counts as put down at the drop pose within this (m, horizontal) of the TCP there."""
+MAX_TRIAL_S = 40.0
+"""The executive's trial timeout in the bench (the paper's slowest method averaged 36 s)."""
+EXTRA_S = 8.0
+"""Simulated time allowed before the first detection and after the trial's end."""
+DROP_XY = tcp_pose(Q_DROP)[:2, 3]
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    camera_hz: float = 5.0
+    max_trial_s: float = MAX_TRIAL_S
+    handoversim_timeout_s: float = HANDOVERSIM_TIMEOUT_S
+
+
+@dataclass
+class Job:
+    method: str
+    condition: str
+    index: int
+    seed: int
+
+
+class Engines:
+    """What a worker loads once and keeps: the ONNX model and the planner."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.model = GraspModel.load(settings.classifier.model) if settings.classifier.model else GraspModel.load()
+        self.planner = Planner(settings.planner)
+
+
+def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions(),
+              plant: Callable[[float, RobotSim], None] | None = None) -> dict:
+    """One closed-loop trial; its result as a JSON-ready dict (see :func:`handoversim_outcome`).
+
+    ``plant`` (tests) is called after every tick with the time and the robot stand-in, so a test
+    can force the arm somewhere (a planted contact)."""
+    wall0 = time.perf_counter()
+    s = engines.settings
+    tasker = s.tasker.model_copy(update={"trial_timeout_s": options.max_trial_s, "method": job.method,
+                                         "scenario": job.condition})
+    world = ClosedLoopWorld(job.condition, job.seed, job.index, frame_hz=options.camera_hz, cell=s.cell)
+    robot = RobotSim(s.robot_sim)
+    execu = Executive(tasker, cell=s.cell, method=job.method, scenario=job.condition)
+    clf = Classifier(engines.model, s.classifier)
+    every = max(1, int(round(1.0 / (options.camera_hz * TICK_S))))
+    obs = Observation()
+    replies: list[PlanReply] = []
+    record: TrialRecord | None = None
+    plan_s: list[float] = []
+    classify_s = 0.0
+    frames = 0
+    t_cap = world.presenting_since() + options.max_trial_s + EXTRA_S
+    k = 0
+    t = 0.0
+    while t <= t_cap:
+        t = k * TICK_S
+        stamp = int(round(t * 1e9))
+        state = robot.state(stamp, s.cell)
+        world.update(t, state)
+        truth = world.truth(stamp)
+        robot.observe_truth(truth)
+        if k % every == 0:
+            c0 = time.perf_counter()
+            body = world.track(stamp)
+            info = world.camera_info(stamp)
+            depth = world.depth(stamp, frames, body)
+            for est in clf.classify(depth, body, info):
+                obs.estimates[est.side] = Seen(est, t)
+            obs.body, obs.camera = Seen(body, t), info
+            classify_s += time.perf_counter() - c0
+            frames += 1
+        obs.robot, obs.truth = Seen(state, t), Seen(truth, t)
+        obs.plan_replies, replies = replies, []
+        for msg in execu.tick(obs, t):
+            if isinstance(msg, RobotCommand):
+                robot.command(msg)
+            elif isinstance(msg, PlanRequest):
+                p0 = time.perf_counter()
+                try:
+                    replies.append(PlanReply(msg.request_id, engines.planner.plan(msg)))
+                except ValueError as exc:  # the planner's service answers these as errors too
+                    replies.append(PlanReply(msg.request_id, None, str(exc)))
+                plan_s.append(time.perf_counter() - p0)
+            elif isinstance(msg, TrialRecord):
+                record = msg
+        obs.controls = []
+        for i in range(ROBOT_STEPS):
+            robot.step(TICK_S / ROBOT_STEPS)
+            if i % CONTACT_EVERY == CONTACT_EVERY - 1:
+                world.check_contact(t + (i + 1) * TICK_S / ROBOT_STEPS, robot.q, robot.width)
+        if plant is not None:
+            plant(t, robot)
+        k += 1
+        if record is not None:
+            break
+    t_end = k * TICK_S
+    world.update(t_end, robot.state(int(round(t_end * 1e9)), s.cell))  # see where the block went
+    wall = time.perf_counter() - wall0
+    return result_row(job, record, world, t_end, wall, options, {
+        "frames": frames, "classify_wall_s": round(classify_s, 3), "plans": len(plan_s),
+        "plan_wall_s": round(sum(plan_s), 3), "ticks": k})
+
+
+def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim_s: float, wall_s: float,
+               options: BenchOptions, cost: dict) -> dict:
+    """The trial's row: the TrialRecord's metrics, the world's account, the HandoverSim outcome."""
+    rec = record.model_dump(mode="json", exclude={"stamp_ns", "cell"}) if record is not None else {"outcome": "not_started"}
+    start = None
+    if record is not None and record.trial_duration_s is not None:
+        start = (record.stamp_ns / 1e9) - record.trial_duration_s
+    hs, hs_t = handoversim_outcome(record, world, start, options.handoversim_timeout_s)
+    landed = world.landed
+    at_drop = landed is not None and float(np.linalg.norm(landed[:2] - DROP_XY)) <= DROP_TOLERANCE_M
+    return {
+        "method": job.method, "condition": job.condition, "index": job.index, "seed": job.seed,
+        **{("tasker_outcome" if k == "outcome" else k): v for k, v in rec.items()},
+        "handoversim": hs, "handoversim_time_s": hs_t, "world_contacts": world.contacts,
+        "block_at_drop": at_drop, "detected_at_s": start, "sim_s": round(sim_s, 2), "wall_s": round(wall_s, 3),
+        "person": world.summary(), "events": [(round(e.t, 2), e.what) for e in world.events][:40], **cost,
+    }
+
+
+def handoversim_outcome(record: TrialRecord | None, world: ClosedLoopWorld, start: float | None,
+                        timeout_s: float) -> tuple[str, float | None]:
+    """(outcome, seconds from first detection): the first of contact, drop or success within
+    ``timeout_s`` of the first detection of the hand, else timeout."""
+    if start is None:
+        return "timeout", None
+    end = record.stamp_ns / 1e9 if record is not None else math.inf
+    candidates = []
+    touch = next((e.t for e in world.events if e.what == "gripper touched the hand"), None)
+    if touch is not None:
+        candidates.append((touch, "contact"))
+    landed = world.landed
+    at_drop = landed is not None and float(np.linalg.norm(landed[:2] - DROP_XY)) <= DROP_TOLERANCE_M
+    released = next((e.t for e in world.events if e.what == "robot released the block"), None)
+    if record is not None and record.outcome == "success" and at_drop:
+        candidates.append((end, "success"))
+    elif released is not None and not at_drop:
+        candidates.append((released, "drop"))
+    elif record is not None and record.outcome == "object_drop":
+        candidates.append((end, "drop"))
+    candidates.sort()
+    if candidates and candidates[0][0] - start <= timeout_s:
+        return candidates[0][1], round(candidates[0][0] - start, 2)
+    return "timeout", None
+
+
+def jobs(methods, conditions, trials: int, seed: int) -> list[Job]:
+    """Every (method, condition, trial) with the same persons for every method: trial i of a
+    condition is the same subject, grasp and behaviour whichever method meets it."""
+    return [Job(m, c, i, seed) for c in conditions for i in range(trials) for m in methods]
+
+
+_ENGINES: Engines | None = None
+
+
+def _init(settings_json: str) -> None:
+    global _ENGINES
+    _ENGINES = Engines(Settings.model_validate_json(settings_json))
+
+
+def _work(args) -> dict:
+    job, options = args
+    return run_trial(job, _ENGINES, options)
+
+
+def run(jobs_: list[Job], settings: Settings | None = None, workers: int = 2,
+        options: BenchOptions = BenchOptions()) -> Iterator[dict]:
+    """Run ``jobs_`` over ``workers`` processes (1: in this process); rows as trials finish."""
+    settings = settings or Settings()
+    if workers <= 1:
+        engines = Engines(settings)
+        for j in jobs_:
+            yield run_trial(j, engines, options)
+        return
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers, initializer=_init, initargs=(settings.model_dump_json(),)) as pool:
+        yield from pool.imap_unordered(_work, [(j, options) for j in jobs_])
+
+
+def run_bench(methods, conditions, trials: int, seed: int, workers: int = 2, options: BenchOptions = BenchOptions(),
+              settings: Settings | None = None, progress: Callable[[dict], None] | None = None) -> dict:
+    """Every job, the rows in job order, and the run's speed: simulated seconds over wall
+    seconds for the whole run (``realtime_factor``) and per worker (sum of each trial's own)."""
+    todo = jobs(methods, conditions, trials, seed)
+    t0 = time.perf_counter()
+    rows = []
+    for row in run(todo, settings, workers, options):
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+    wall = time.perf_counter() - t0
+    order = {(j.method, j.condition, j.index): k for k, j in enumerate(todo)}
+    rows.sort(key=lambda r: order[(r["method"], r["condition"], r["index"])])
+    sim = sum(r["sim_s"] for r in rows)
+    return {
+        "rows": rows,
+        "meta": {"methods": list(methods), "conditions": list(conditions), "trials": trials, "seed": seed,
+                 "workers": workers, "camera_hz": options.camera_hz, "max_trial_s": options.max_trial_s,
+                 "handoversim_timeout_s": options.handoversim_timeout_s, "simulated_s": round(sim, 1),
+                 "wall_s": round(wall, 1), "realtime_factor": round(sim / wall, 1) if wall > 0 else None,
+                 "per_worker_realtime_factor": round(sim / max(sum(r["wall_s"] for r in rows), 1e-9), 1)},
+    }

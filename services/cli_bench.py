@@ -1,0 +1,81 @@
+"""``handover bench``: the closed-loop evaluation (the paper's Table I / II) from the command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from tqdm import tqdm
+
+console = Console(stderr=True)
+DEFAULT_OUT = Path("runs/bench")
+
+
+def _choice(value: str, allowed: tuple[str, ...], what: str) -> list[str]:
+    if value == "all":
+        return list(allowed)
+    picked = [v.strip() for v in value.split(",") if v.strip()]
+    bad = [v for v in picked if v not in allowed]
+    if bad or not picked:
+        raise typer.BadParameter(f"unknown {what} {', '.join(bad) or value!r}; expected all or any of {', '.join(allowed)}",
+                                 param_hint=f"--{what}")
+    return picked
+
+
+def bench(
+    method: Annotated[str, typer.Option(help="ours, simple, handpose, a comma-separated list, or all.")] = "all",
+    scenario: Annotated[str, typer.Option(help="Person model: attentive, freeform, distracted, a comma-separated list, or all.")] = "all",
+    trials: Annotated[int, typer.Option(min=1, help="Trials per method and condition (trial i meets the same person for every method).")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed of the persons, their grasps and the sensors.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Processes that run trials side by side (lockstep mode).")] = 2,
+    camera_hz: Annotated[float, typer.Option(min=1.0, max=30.0, help="Classifier cadence on the simulated clock (lockstep).")] = 5.0,
+    max_trial: Annotated[float, typer.Option(min=5.0, help="Executive trial timeout (s) in the bench.")] = 40.0,
+    out: Annotated[Path, typer.Option(help="Folder for the tables (markdown, CSV), trials.jsonl, summary.json and bench.png.")] = DEFAULT_OUT,
+    distributed: Annotated[bool, typer.Option("--distributed", help="Run the trials through the real processes over Zenoh "
+                                                                   "(world_sim, classifier, planner, tasker, robot_sim) in real time.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (the tables and the run's figures).")] = False,
+) -> None:
+    """Closed-loop handover trials: the simulated person presents a block and reacts to the robot.
+
+    Lockstep (default): the real cores (world render -> classifier on ONNX -> tasker -> planner -> robot stand-in) on
+    a simulated clock, many times faster than real time. Writes Table I (per method) and Table II (per condition) with
+    the paper's numbers beside ours, HandoverSim-style outcomes per trial (success, hand contact, object drop, timeout
+    at 13 s), and a plot. --distributed runs a few trials through the deployed processes instead.
+    """
+    from services import bench as b
+    from services import bench_report as report
+    from shared.world.closed_loop import CONDITIONS
+
+    methods = _choice(method, b.METHODS, "method")
+    conditions = _choice(scenario, CONDITIONS, "scenario")
+    options = b.BenchOptions(camera_hz=camera_hz, max_trial_s=max_trial)
+    total = len(methods) * len(conditions) * trials
+    bar = tqdm(total=total, desc="distributed trials" if distributed else "trials", unit="trial", disable=as_json)
+    outcomes: dict[str, int] = {}
+
+    def progress(row: dict) -> None:
+        outcomes[row["handoversim"]] = outcomes.get(row["handoversim"], 0) + 1
+        bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
+        bar.update(1)
+
+    if distributed:
+        from services.bench_distributed import run_distributed
+
+        result = run_distributed(methods, conditions, trials, seed, options, progress=progress,
+                                 log=(lambda _m: None) if as_json else (lambda m: bar.write(m)))
+    else:
+        result = b.run_bench(methods, conditions, trials, seed, workers, options, progress=progress)
+    bar.close()
+    files = report.write(out, result["rows"], result["meta"])
+    t = report.tables(result["rows"])
+    if as_json:
+        print(json.dumps({**result["meta"], **t, "files": files}))
+        return
+    console.print(report.markdown(t))
+    m = result["meta"]
+    console.print(f"{len(result['rows'])} trials, {m['simulated_s']:.0f} s simulated in {m['wall_s']:.0f} s wall: "
+                  f"{m['realtime_factor']}x real time ({m.get('per_worker_realtime_factor')}x per worker)")
+    console.print(f"files in {out}: " + ", ".join(Path(p).name for p in files.values()))

@@ -1,0 +1,452 @@
+"""The closed-loop handover world: a simulated person who presents a block and reacts to the robot.
+
+A recorded feed cannot answer the robot: its hand never lets go and never flinches. This world
+can. Each trial is one person (a subject the classifier never saw: population index
+``SUBJECT_BASE`` + trial) who walks up with the block at their side, raises it over the table
+and holds it out, and then:
+
+- **lets go** once the gripper holds the block (the robot stand-in reports ``object_attached``):
+  ``RELEASE_DELAY_S`` later the hand opens (the truth's ``holding`` turns false) and the arm
+  goes back to the person's side;
+- **pulls back on contact**: when the Franka hand or fingers touch the hand's skin (exact
+  capsule-against-mesh distance, ``shared.panda.gripper_min_distance``), the hand jerks
+  ``FLINCH_M`` back towards the body, waits, and offers the block again where it was.
+
+The block lives in one of three places: the hand (its pose comes from the hand pose), the
+gripper (fixed in the TCP frame from the moment the robot attached it), or the table (where the
+robot stand-in dropped it). The camera sees the person, the table, the block and the robot
+(``shared.world.robot``), so the arm occludes the hand as it reaches in; the body tracker loses
+a hand hidden behind the arm (confidence LOW, as the Azure Kinect SDK reports predicted joints).
+
+The person models, after the paper's user study (Table II):
+
+- ``attentive``: one of the five holding grasps (cycled over trials, so every grasp gets its
+  share), the hand held still (a few millimetres of sway);
+- ``freeform``: any grasp: 77 % of them in the taxonomy (the paper's share), the rest grasps
+  outside it (``shared.world.poses.sample_untaxonomic_pose``); more sway, sometimes one
+  reposition of the hand;
+- ``distracted``: a taxonomy grasp, with unintended drift (a slow wander of several
+  centimetres), repositions of the hand and, in half the trials, a change of grasp partway
+  through the robot's approach.
+
+Rendering is restricted to what the classifier reads: the crop box around each tracked hand
+(the rest of the frame stays 0, "no reading"), so a frame costs a few milliseconds rather than
+the ~70 ms of a full frame. Everything is deterministic from ``(seed, index)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.body import CONFIDENCE_LOW, HAND_JOINTS
+from shared.geometry import matrix_pose
+from shared.handcrop import CROP_RADIUS, crop_box
+from shared.messages import BodyFrame, CameraInfo, DepthFrame, RobotState, Truth, TruthHand
+from shared.panda import gripper_min_distance, tcp_pose
+from shared.taxonomy import HOLDING_CLASSES
+from shared.world.camera import WFOV_2X2BINNED, Primitives, depth_mode, render_depth, sensor_noise_for_crop
+from shared.world.episodes import CAMERA_TARGET, _slerp, _smooth, handover_point
+from shared.world.hand import BodyDims, HandModel, subject
+from shared.world.poses import HandPose, sample_pose, sample_untaxonomic_pose
+from shared.world.robot import robot_primitives, segment_blocked
+from shared.world.scene import TABLE_HEIGHT, HandState, Person, Scene, compose, look_at, place_hand, rest_wrist
+from shared.world.tracker import DEFAULT_TRACKER, BodyTracker, body_frame
+
+CONDITIONS = ("attentive", "freeform", "distracted")
+CAMERA_POSITION = (0.1, -0.45, 0.40)
+"""The Kinect of the closed-loop cell: on the robot's side, off to its right and below the arm's
+home pose. The recorded episodes' camera (0.0, -0.45, 0.62) looks past the gripper at home, and
+for tall subjects, who hold the block high, the gripper cut into the crop around the hand (the
+sight line came within 0 cm of it); from here it keeps at least 6 cm clear over 20 subjects
+(checked with ``robot.segment_blocked``), inside the dataset's camera range."""
+"""The person models, after the paper's user-study conditions."""
+DEPTH_MODE = WFOV_2X2BINNED.name
+"""The closed-loop Kinect runs in its wide binned mode (512 x 512 over 120 degrees): it sees the
+whole cell and has a quarter of NFOV unbinned's pixels per degree, so a crop costs about a
+quarter to render and to cut, which is what lets the bench run many times faster than real
+time. The classifier was trained on NFOV unbinned crops; on this mode's crops of closed-loop
+subjects it scores within a couple of points of that (tests/test_closed_loop.py checks it)."""
+SUBJECT_BASE = 5000
+"""Bench subjects are population indices 5000 + trial: the dataset's are 0..N, episodes' 100+."""
+IN_TAXONOMY_SHARE = 0.77
+"""Share of freeform grasps inside the taxonomy (the paper's user study)."""
+OFFER_Z_RANGE = (0.28, 0.50)
+RAISE_S = 1.0
+RELEASE_DELAY_S = 0.15
+"""From the robot holding the block to the hand opening."""
+RETRACT_AFTER_S = 0.3
+RETRACT_S = 1.2
+FLINCH_M = 0.12
+FLINCH_S = 0.35
+FLINCH_HOLD_S = 1.0
+RETURN_S = 1.0
+CONTACT_RANGE_M = 0.40
+"""Gripper centre farther than this from the palm: no contact test at all."""
+GRIPPER_CENTRE = np.array([0.0, 0.0, -0.045])
+GRIPPER_RADIUS = 0.16
+"""A sphere (TCP-frame centre, radius) that holds the bounding spheres of the Franka hand's and
+fingers' collision shapes at any width (they reach 0.155 m from that centre; tested)."""
+_BACK = np.array([1.0, 0.0, 0.25]) / np.linalg.norm([1.0, 0.0, 0.25])
+"""Towards the person (who stands at +x) and a little up: the direction of a flinch."""
+
+
+@dataclass(frozen=True)
+class Move:
+    """A palm displacement ramped in (smoothstep) over ``[t0, t0 + duration]`` and kept."""
+
+    t0: float
+    duration: float
+    delta: np.ndarray
+
+    def at(self, t: float) -> np.ndarray:
+        return self.delta * _smooth((t - self.t0) / self.duration)
+
+
+@dataclass
+class Script:
+    """What the person will do, drawn once per trial (see :func:`draw_script`)."""
+
+    condition: str
+    index: int
+    pose: HandPose
+    in_taxonomy: bool
+    rest_s: float
+    palm_offset: np.ndarray
+    sway_m: float
+    moves: list[Move] = field(default_factory=list)
+    drift_m: float = 0.0
+    drift_hz: float = 0.0
+    change_at: float | None = None
+    """When the grasp changes (s), or None."""
+    change_to: HandPose | None = None
+    phase: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def label(self) -> str:
+        return self.pose.label
+
+
+def draw_script(condition: str, seed: int, index: int, hand: HandModel, side: str) -> Script:
+    """The trial's script for person model ``condition`` (see the module docstring)."""
+    if condition not in CONDITIONS:
+        raise ValueError(f"unknown condition {condition!r}; expected one of {', '.join(CONDITIONS)}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xC105ED, CONDITIONS.index(condition), index]))
+    rest_s = float(rng.uniform(0.3, 0.8))
+    present = rest_s + RAISE_S
+    offset = rng.uniform([-0.04, -0.06, -0.03], [0.04, 0.06, 0.03])
+    phase = rng.uniform(0, 2 * math.pi, 3)
+    in_taxonomy = True
+    if condition == "attentive":
+        pose = sample_pose(HOLDING_CLASSES[index % len(HOLDING_CLASSES)], hand, side, rng)
+        return Script(condition, index, pose, True, rest_s, offset, 0.003, phase=phase)
+    if condition == "freeform":
+        if rng.random() < IN_TAXONOMY_SHARE:
+            pose = sample_pose(HOLDING_CLASSES[int(rng.integers(len(HOLDING_CLASSES)))], hand, side, rng)
+        else:
+            pose, in_taxonomy = sample_untaxonomic_pose(hand, side, rng), False
+        moves = []
+        if rng.random() < 0.3:
+            moves.append(Move(present + float(rng.uniform(1.5, 5.0)), 0.8, _horizontal(rng, 0.05, 0.10)))
+        return Script(condition, index, pose, in_taxonomy, rest_s, offset, 0.005, moves, phase=phase)
+    pose = sample_pose(HOLDING_CLASSES[int(rng.integers(len(HOLDING_CLASSES)))], hand, side, rng)
+    moves = []
+    t = present
+    for _ in range(3):
+        t += float(rng.exponential(3.0)) + 0.8
+        if rng.random() < 0.5:
+            moves.append(Move(t, 0.7, _horizontal(rng, 0.06, 0.14)))
+    change_at = change_to = None
+    if rng.random() < 0.5:
+        other = [c for c in HOLDING_CLASSES if c != pose.label]
+        change_to = sample_pose(other[int(rng.integers(len(other)))], hand, side, rng)
+        change_at = present + float(rng.uniform(1.5, 5.0))
+    return Script(condition, index, pose, True, rest_s, offset, 0.004, moves, float(rng.uniform(0.02, 0.05)),
+                  float(rng.uniform(0.1, 0.25)), change_at, change_to, phase)
+
+
+def offer_height(subj) -> float:
+    """Palm height over the table (m) of a person offering an object: elbow bent about a right
+    angle, the forearm level, so the hand is at elbow height (shoulder height less the upper
+    arm), within OFFER_Z_RANGE. (The recorded episodes' ``handover_point`` holds the hand lower,
+    the arm almost straight, as someone waiting rather than offering.)"""
+    d = BodyDims.of(subj)
+    return float(np.clip(d.shoulder_height - d.upper_arm - TABLE_HEIGHT, *OFFER_Z_RANGE))
+
+
+def _hang(pose: HandPose, hand: HandModel) -> np.ndarray:
+    """How much higher the palm goes so that the block, not the palm, is at the offering height.
+
+    A person offers the object: holding it from above (pinch-top, lifting) they raise the hand by
+    as much as the block hangs below the palm, rather than holding the block that much lower
+    (which would put it within a few centimetres of the table, where no gripper fits under it).
+    """
+    T = place_hand(pose, hand, Person(0.0, 0.0), np.zeros(3)).T_base_wrist
+    if pose.block is None:
+        return np.zeros(3)
+    below = -float((T @ pose.block.pose())[2, 3])
+    return np.array([0.0, 0.0, max(0.0, below)])
+
+
+def _horizontal(rng, lo: float, hi: float) -> np.ndarray:
+    a = rng.uniform(0, 2 * math.pi)
+    d = rng.uniform(lo, hi)
+    return np.array([0.5 * d * math.cos(a), d * math.sin(a), rng.uniform(-0.3, 0.3) * d])
+
+
+def _segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distance from ``p`` to each segment a[i]-b[i]."""
+    ab = b - a
+    u = np.clip(((p - a) * ab).sum(axis=1) / np.maximum((ab * ab).sum(axis=1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(a + u[:, None] * ab - p, axis=1)
+
+
+@dataclass
+class Event:
+    t: float
+    what: str
+    detail: str = ""
+
+
+class ClosedLoopWorld:
+    """One trial's world (see the module docstring). Drive it with :meth:`update` once per
+    tick and :meth:`check_contact` as often as the robot moves; read it with :meth:`truth`,
+    :meth:`camera_info`, :meth:`track` and :meth:`depth`."""
+
+    def __init__(self, condition: str, seed: int, index: int, side: str = "right", frame_hz: float = 10.0,
+                 cell: str = "cell0", crop_radius: float = CROP_RADIUS, mode: str = DEPTH_MODE):
+        self.condition, self.seed, self.index, self.side, self.cell = condition, seed, index, side, cell
+        self.subject = subject(seed, SUBJECT_BASE + index)
+        self.hand = HandModel(self.subject)
+        self.script = draw_script(condition, seed, index, self.hand, side)
+        palm0, x0 = handover_point(self.subject, side)
+        palm0[2] = offer_height(self.subject)
+        self.palm0 = palm0 + self.script.palm_offset + _hang(self.script.pose, self.hand)
+        self.person = Person(x0 + float(self.script.palm_offset[0]), float(self.script.palm_offset[1]) * 0.5)
+        self.mode = depth_mode(mode)
+        self.T_cam = look_at(CAMERA_POSITION, CAMERA_TARGET)
+        self.crop_radius = crop_radius
+        rate = 30.0 / frame_hz  # the tracker's error model is per 30 fps frame: same statistics per second
+        model = dataclasses.replace(DEFAULT_TRACKER, error_start=min(1.0, DEFAULT_TRACKER.error_start * rate),
+                                    error_mean_frames=max(1.0, DEFAULT_TRACKER.error_mean_frames / rate))
+        self.tracker = BodyTracker(np.random.default_rng(np.random.SeedSequence([seed, 0x7EAC, index])), model)
+        self.noise_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF7A3E, index]))
+        self.t = 0.0
+        self.events: list[Event] = []
+        self.moves: list[Move] = list(self.script.moves)
+        self.released_at: float | None = None
+        self.block_state = "hand"
+        self._block_local: np.ndarray | None = None
+        self._block_T: np.ndarray | None = None
+        self.block_size: np.ndarray = self.script.pose.block.size.copy()
+        self.landed: np.ndarray | None = None
+        """Where the robot put the block down (base frame), once it has."""
+        self.landed_q: np.ndarray | None = None
+        """The arm's configuration when it let the block go."""
+        self.contacts = 0
+        self._in_contact = False
+        self._contact_key = None
+        self._flinch_until = -math.inf
+        self._present_T: np.ndarray | None = None
+        self.robot_q: np.ndarray | None = None
+        self.robot_width = 0.08
+        self._robot_prims: Primitives | None = None
+        self.scene: Scene = self._compose(0.0)
+
+    # -- the person -------------------------------------------------------------------------------
+
+    def pose_at(self, t: float) -> HandPose:
+        s = self.script
+        pose = s.pose
+        if s.change_at is not None and t >= s.change_at + 0.3:
+            pose = s.change_to
+        if self.released_at is not None and t >= self.released_at:
+            pose = dataclasses.replace(pose, block=None, label="others")
+        return pose
+
+    def palm_at(self, t: float) -> np.ndarray:
+        s = self.script
+        p = self.palm0.copy()
+        for m in self.moves:
+            p += m.at(t)
+        p += s.sway_m * np.sin(2 * math.pi * np.array([0.31, 0.23, 0.17]) * t + s.phase)
+        if s.drift_m:
+            p[:2] += s.drift_m * np.array([math.sin(2 * math.pi * s.drift_hz * t + s.phase[0]),
+                                           math.sin(2 * math.pi * 0.7 * s.drift_hz * t + s.phase[1])])
+        return p
+
+    def _wrist(self, t: float, pose: HandPose) -> np.ndarray:
+        s = self.script
+        rest = rest_wrist(self.subject, self.person, self.side)
+        if t < s.rest_s:
+            return rest
+        T = place_hand(pose, self.hand, self.person, self.palm_at(t)).T_base_wrist
+        if s.change_at is not None and s.change_at <= t < s.change_at + 0.6:
+            a = place_hand(s.pose, self.hand, self.person, self.palm_at(t)).T_base_wrist
+            b = place_hand(s.change_to, self.hand, self.person, self.palm_at(t)).T_base_wrist
+            T = _slerp(a, b, _smooth((t - s.change_at) / 0.6))
+        if t < s.rest_s + RAISE_S:
+            return _slerp(rest, T, _smooth((t - s.rest_s) / RAISE_S))
+        if self.released_at is not None and t >= self.released_at + RETRACT_AFTER_S:
+            if self._present_T is None:
+                self._present_T = T
+            return _slerp(self._present_T, rest, _smooth((t - self.released_at - RETRACT_AFTER_S) / RETRACT_S))
+        return T
+
+    def _compose(self, t: float) -> Scene:
+        pose = self.pose_at(t)
+        if self.block_state != "hand" and pose.block is not None:
+            pose = dataclasses.replace(pose, block=None)
+        return compose(self.subject, self.hand, self.person, {self.side: HandState(pose, self._wrist(t, pose))},
+                       self.T_cam, self.mode)
+
+    @property
+    def holding(self) -> bool:
+        """The person still holds the block."""
+        return self.block_state == "hand"
+
+    def presenting_since(self) -> float:
+        return self.script.rest_s + RAISE_S
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def update(self, t: float, robot: RobotState | None) -> None:
+        """Advance to time ``t`` (s since the trial began) and react to the robot's state."""
+        self.t = t
+        if robot is not None:
+            self.robot_q = np.asarray(robot.q, dtype=float)
+            self.robot_width = float(robot.gripper_width)
+            self._robot_prims = robot_primitives(self.robot_q, self.robot_width)
+            T_tcp = tcp_pose(self.robot_q)
+            if self.block_state == "hand" and robot.object_attached:
+                T_block = self.scene.object_pose(self.side)
+                if T_block is not None:
+                    self._block_local = np.linalg.inv(T_tcp) @ T_block
+                self.block_state = "gripper"
+                self.released_at = t + RELEASE_DELAY_S
+                self.events.append(Event(t, "robot holds the block"))
+            elif self.block_state == "gripper" and not robot.object_attached:
+                self.block_state = "table"
+                self.landed = None if robot.object_position is None else np.asarray(robot.object_position, dtype=float)
+                self.landed_q = self.robot_q.copy()
+                self.events.append(Event(t, "robot released the block", f"at {np.round(self.landed, 3).tolist() if self.landed is not None else '?'}"))
+            if self.block_state == "gripper" and self._block_local is not None:
+                self._block_T = T_tcp @ self._block_local
+            elif self.block_state == "table" and self.landed is not None and self._block_T is not None:
+                self._block_T = self._block_T.copy()
+                self._block_T[:3, 3] = self.landed
+        self.scene = self._compose(t)
+
+    def check_contact(self, t: float, q, width: float) -> bool:
+        """Test the gripper at ``q`` (fingers ``width`` apart) against the hand's skin now; a
+        new contact is counted and makes the person flinch. True while touching."""
+        q = np.asarray(q, dtype=float)
+        key = (id(self.scene), float(width))
+        if self._contact_key is not None and self._contact_key[0] == key and np.abs(self._contact_key[1] - q).max() < 1e-5:
+            return self._in_contact  # neither the hand nor the arm moved since the last test
+        self._contact_key = (key, q.copy())
+        T_tcp = tcp_pose(q)
+        touching = False
+        centre = T_tcp[:3, :3] @ GRIPPER_CENTRE + T_tcp[:3, 3]
+        if np.linalg.norm(centre - self.scene.hand_position(self.side)) < CONTACT_RANGE_M:
+            skin = self._skin()
+            gap = _segment_point_distance(skin.a, skin.b, centre) - skin.r
+            near = np.flatnonzero(gap < GRIPPER_RADIUS)  # the exact test only where the bounding sphere reaches
+            near_s = np.flatnonzero(np.linalg.norm(skin.sphere_c - centre, axis=1) - skin.sphere_r < GRIPPER_RADIUS)
+            if len(near) or len(near_s):
+                capsules = [(skin.a[i], skin.b[i], float(skin.r[i])) for i in near]
+                spheres = [(skin.sphere_c[i], float(skin.sphere_r[i])) for i in near_s]
+                touching = gripper_min_distance(T_tcp, float(width), capsules, spheres) <= 0.0
+        if touching and not self._in_contact:
+            self.contacts += 1
+            self.events.append(Event(t, "gripper touched the hand"))
+            if t >= self._flinch_until and self.released_at is None:
+                self.moves.append(Move(t, FLINCH_S, FLINCH_M * _BACK))
+                self.moves.append(Move(t + FLINCH_S + FLINCH_HOLD_S, RETURN_S, -FLINCH_M * _BACK))
+                self._flinch_until = t + FLINCH_S + FLINCH_HOLD_S + RETURN_S
+                self.events.append(Event(t, "person pulled back"))
+        self._in_contact = touching
+        return touching
+
+    def _skin(self):
+        key = id(self.scene)
+        if getattr(self, "_skin_key", None) != key:
+            self._skin_key, self._skin_cache = key, self.scene.hand_skin(self.side)
+        return self._skin_cache
+
+    # -- what the sensors and the truth say -------------------------------------------------------
+
+    def block_pose(self) -> np.ndarray | None:
+        """The block's pose (4x4, base frame) wherever it is."""
+        if self.block_state == "hand":
+            return self.scene.object_pose(self.side)
+        return self._block_T
+
+    def _stamp(self, stamp_ns: int) -> dict:
+        return {"stamp_ns": stamp_ns, "cell": self.cell}
+
+    def truth(self, stamp_ns: int) -> Truth:
+        hands = [TruthHand(**h) for h in self.scene.truth()]
+        return Truth(**self._stamp(stamp_ns), subject=f"bench-{self.seed}-{SUBJECT_BASE + self.index}", hands=hands)
+
+    def camera_info(self, stamp_ns: int) -> CameraInfo:
+        i = self.scene.intrinsics
+        return CameraInfo(**self._stamp(stamp_ns), width=i.width, height=i.height, fx=i.fx, fy=i.fy, cx=i.cx, cy=i.cy,
+                          depth_mode=self.mode.name, base_from_camera=matrix_pose(self.T_cam))
+
+    def _prims_base(self) -> Primitives:
+        parts = [self.scene.prims]
+        if self._robot_prims is not None:
+            parts.append(self._robot_prims)
+        T = self.block_pose()
+        if self.block_state != "hand" and T is not None:
+            parts.append(Primitives(box_c=T[:3, 3][None], box_R=T[:3, :3][None], box_h=0.5 * self.block_size[None]))
+        return Primitives.concat(parts)
+
+    def track(self, stamp_ns: int) -> BodyFrame:
+        """The body tracker's frame now; a hand hidden behind the arm drops to confidence LOW."""
+        sc = self.scene
+        j, R = sc.joints_camera()
+        tracked = self.tracker.track(j, R, sc.intrinsics, (self.mode.min_range, self.mode.max_range))
+        if self._robot_prims is not None:
+            cam = self.T_cam[:3, 3]
+            for chain in HAND_JOINTS.values():
+                if segment_blocked(cam, sc.joints[chain[1]], self._robot_prims):
+                    for k in chain[1:]:
+                        tracked.confidence[k] = min(int(tracked.confidence[k]), CONFIDENCE_LOW)
+        return body_frame(tracked, stamp_ns, self.cell)
+
+    def depth(self, stamp_ns: int, seq: int, body: BodyFrame) -> DepthFrame:
+        """The depth frame the classifier reads: the crop box around each tracked hand rendered
+        with the sensor's noise (robot and block included), zero ("no reading") elsewhere."""
+        intr = self.scene.intrinsics
+        frame = np.zeros((intr.height, intr.width), np.uint16)
+        prims = self._prims_base().transformed(self.scene.T_camera_base)
+        r = self.crop_radius
+        for b in body.bodies:
+            for side, chain in HAND_JOINTS.items():
+                if int(b.confidence[chain[1]]) == 0:
+                    continue
+                hc = np.asarray(b.positions[chain[1]], dtype=float)
+                box = crop_box(hc, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, r)
+                if box is None:
+                    continue
+                u0, v0, u1, v1 = box
+                roi = (max(0, u0 - 2), max(0, v0 - 2), min(intr.width, u1 + 2), min(intr.height, v1 + 2))
+                ideal = render_depth(prims, intr, roi, coarse_beyond=float(hc[2]) + r + 0.05)
+                sub = sensor_noise_for_crop(ideal, intr, self.mode, self.noise_rng, roi, (float(hc[2]) - r, float(hc[2]) + r))
+                view = frame[roi[1]:roi[3], roi[0]:roi[2]]
+                np.copyto(view, sub, where=view == 0)
+        return DepthFrame(**self._stamp(stamp_ns), seq=seq, depth=frame)
+
+    def summary(self) -> dict:
+        """The person's side of the trial, JSON-ready."""
+        s = self.script
+        return {"condition": self.condition, "index": self.index, "subject": SUBJECT_BASE + self.index,
+                "grasp": s.pose.label, "variant": s.pose.variant, "in_taxonomy": s.in_taxonomy,
+                "grasp_change": None if s.change_to is None else s.change_to.label,
+                "repositions": len(s.moves), "contacts": self.contacts, "block": self.block_state,
+                "landed": None if self.landed is None else [round(float(v), 4) for v in self.landed]}

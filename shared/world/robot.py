@@ -1,0 +1,90 @@
+"""The Panda as the depth camera sees it: capsules and boxes for the renderer.
+
+Why the world draws the robot. In a closed-loop handover the arm comes between the camera and
+the hand as it reaches in, and the gripper's fingers end up in the classifier's crop around
+the hand: a simulated camera that left the robot out would hand the classifier and the body
+tracker a cleaner view than a real Kinect gives. Collision geometry (``shared.panda``, convex
+meshes for coal) is not something the ray caster draws, so the arm is drawn as a capsule per
+link between joint origins (radii from the Panda's link castings, 5-7.5 cm) and the hand and
+fingers as boxes with the Franka hand's extents. Only depth matters here, so centimetre-level
+agreement with the meshes is enough.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pinocchio as pin
+
+from shared.panda import GRIPPER_WIDTH_MAX, load_panda
+from shared.world.camera import Primitives
+
+LINK_RADII = (0.075, 0.065, 0.06, 0.06, 0.055, 0.05)
+"""Capsule radii: base->joint 2, joint 2->3, 3->4, 4->5, 5->7, 7->flange (m)."""
+HAND_HALF = np.array([0.03, 0.102, 0.033])
+"""Franka hand body half extents in the panda_hand frame (x thickness, y along the fingers'
+travel, z along the approach), its centre ``HAND_CENTER_Z`` along z."""
+HAND_CENTER_Z = 0.03
+FINGER_HALF = np.array([0.01, 0.0095, 0.024])
+FINGER_CENTER_Z = 0.0794
+"""Finger boxes: centre 7.9 cm along the approach from panda_hand (pads end at the TCP, 10.3 cm)."""
+
+
+@cache
+def _frames() -> tuple[int, int]:
+    m = load_panda().model
+    return m.getFrameId("panda_link8"), m.getFrameId("panda_hand")
+
+
+def robot_primitives(q, width: float) -> Primitives:
+    """The arm at ``q`` with the fingers ``width`` apart, in panda_link0."""
+    panda = load_panda()
+    model = panda.model
+    data = model.createData()
+    pin.forwardKinematics(model, data, np.asarray(q, dtype=float))
+    pin.updateFramePlacements(model, data)
+    f8, fh = _frames()
+    o = [data.oMi[i].translation for i in range(1, model.njoints)]  # joints 1..7
+    pts = [np.array([0.0, 0.0, 0.05]), o[1], o[2], o[3], o[4], o[6], data.oMf[f8].translation]
+    a = np.array(pts[:-1])
+    b = np.array(pts[1:])
+    r = np.array(LINK_RADII)
+    Rh, ph = data.oMf[fh].rotation, data.oMf[fh].translation
+    w = float(np.clip(width, 0.0, GRIPPER_WIDTH_MAX))
+    centers = [ph + Rh @ np.array([0.0, 0.0, HAND_CENTER_Z])]
+    halves = [HAND_HALF]
+    for s in (1.0, -1.0):
+        centers.append(ph + Rh @ np.array([0.0, s * (0.5 * w + FINGER_HALF[1]), FINGER_CENTER_Z]))
+        halves.append(FINGER_HALF)
+    return Primitives(
+        a, b, r, np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)),
+        np.array(centers), np.array([Rh, Rh, Rh]), np.array(halves),
+    )  # fmt: skip
+
+
+def segment_blocked(origin: np.ndarray, target: np.ndarray, prims: Primitives, margin: float = 0.0) -> bool:
+    """True when a capsule of ``prims`` comes within its radius (+ ``margin``) of the segment
+    from ``origin`` to ``target``, short of the target's last 3 cm (the sight line to a joint
+    the tracker would lose behind the arm). Boxes are tested by their bounding spheres."""
+    d = target - origin
+    length = float(np.linalg.norm(d))
+    if length < 1e-6:
+        return False
+    end = origin + d * max(0.0, (length - 0.03) / length)
+    caps_a = np.concatenate([prims.cap_a, prims.box_c])
+    caps_b = np.concatenate([prims.cap_b, prims.box_c])
+    radii = np.concatenate([prims.cap_r, np.linalg.norm(prims.box_h, axis=1)])
+    return bool(np.any(_segment_distances(origin, end, caps_a, caps_b) < radii + margin))
+
+
+def _segment_distances(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray, samples: int = 24) -> np.ndarray:
+    """Distance from the segment p0-p1 to each segment a[i]-b[i], by sampling p0-p1 finely and
+    projecting onto each a-b exactly (error at most half a sample step)."""
+    t = np.linspace(0.0, 1.0, samples)[:, None]
+    pts = p0 + (p1 - p0) * t  # (s, 3)
+    ab = b - a  # (n, 3)
+    denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    u = np.clip(((pts[:, None, :] - a[None]) * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)  # (s, n)
+    closest = a[None] + u[..., None] * ab[None]
+    return np.linalg.norm(pts[:, None, :] - closest, axis=2).min(axis=0)
