@@ -138,7 +138,7 @@ class TaskerSettings(BaseModel):
     stable_ticks: int = Field(default=5, ge=1, le=100, description="ticks a hand must be observed to be stable")
     stable_motion_m: float = Field(default=0.02, gt=0, le=0.5, description="lambda: largest hand motion per tick that is still stable")
     perception_timeout_s: float = Field(default=0.3, gt=0, le=10, description="an estimate older than this counts as no hand")
-    pose_window: int = Field(default=5, ge=1, le=100, description="the block pose is the medoid of this hand's last N estimates")
+    pose_window: int = Field(default=3, ge=1, le=100, description="the block pose is the medoid of this hand's last N estimates")
     occlusion_hold_s: float = Field(
         default=1.0, ge=0, le=10, description="a hand seen but not classifiable (occluded) keeps its last classification this long"
     )
