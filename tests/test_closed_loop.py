@@ -1,0 +1,186 @@
+"""The closed-loop world: the person presents, lets go, flinches; the camera sees the robot."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.planner.ik import IKSolver
+from shared.body import CONFIDENCE_LOW, HAND_JOINTS
+from shared.messages import RobotState
+from shared.panda import GRIPPER_WIDTH_MAX, Q_HOME, load_panda, tcp_pose
+from shared.taxonomy import HOLDING_CLASSES
+from shared.world import closed_loop as cl
+from shared.world.closed_loop import ClosedLoopWorld, draw_script
+from shared.world.hand import HandModel, subject
+from shared.world.robot import robot_primitives, segment_blocked
+
+DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def state(q=Q_HOME, width=GRIPPER_WIDTH_MAX, attached=False, object_position=None) -> RobotState:
+    return RobotState(stamp_ns=0, cell="cell0", q=tuple(float(v) for v in q), dq=(0.0,) * 7, gripper_width=width,
+                      gripper_moving=False, gripper_holding=attached, mode="idle", object_attached=attached,
+                      object_position=object_position)
+
+
+def ik_at(T: np.ndarray) -> np.ndarray:
+    r = IKSolver(12, 0).solve(T, [Q_HOME])
+    assert r.ok, r.reason
+    return r.q
+
+
+def test_robot_primitives_follow_the_arm():
+    p = robot_primitives(Q_HOME, 0.08)
+    assert len(p.cap_r) == 6 and len(p.box_h) == 3
+    tcp = tcp_pose(Q_HOME)[:3, 3]
+    fingers = p.box_c[1:]
+    # the finger boxes straddle the TCP, 8 cm apart plus their own width, and end at it
+    assert np.linalg.norm(fingers[0] - fingers[1]) == pytest.approx(0.08 + 2 * cl_finger_half(), abs=1e-6)
+    assert np.all(np.linalg.norm(fingers - tcp, axis=1) < 0.06)
+    assert p.cap_a[0][2] == pytest.approx(0.05) and p.cap_b[-1][2] > 0.5  # base column up to the flange
+
+
+def cl_finger_half() -> float:
+    from shared.world.robot import FINGER_HALF
+
+    return float(FINGER_HALF[1])
+
+
+def test_gripper_bounding_sphere_holds_every_gripper_shape():
+    from shared.panda import _gripper_poses
+
+    for width in (0.0, 0.04, GRIPPER_WIDTH_MAX):
+        for shape, T in _gripper_poses(np.eye(4), width):
+            c = T[:3, :3] @ shape.center + T[:3, 3]
+            assert np.linalg.norm(c - cl.GRIPPER_CENTRE) + shape.radius <= cl.GRIPPER_RADIUS
+
+
+def test_attentive_persons_cycle_the_five_grasps_and_hold_still():
+    labels = []
+    for i in range(5):
+        w = ClosedLoopWorld("attentive", 0, i)
+        labels.append(w.script.label)
+        w.update(w.presenting_since() + 0.5, None)
+        a = w.scene.hand_position("right")
+        w.update(w.presenting_since() + 2.5, None)
+        b = w.scene.hand_position("right")
+        assert np.linalg.norm(a - b) < 0.012  # a few millimetres of sway
+        assert w.truth(0).hands[0].holding and w.truth(0).hands[0].label == w.script.label
+    assert labels == list(HOLDING_CLASSES)
+
+
+def test_freeform_and_distracted_persons():
+    hand = HandModel(subject(0, cl.SUBJECT_BASE))
+    free = [draw_script("freeform", 0, i, hand, "right") for i in range(60)]
+    share = np.mean([not s.in_taxonomy for s in free])
+    assert 0.1 < share < 0.4  # the paper: 23 % of freeform grasps outside the taxonomy
+    assert all(s.pose.variant.startswith("untaxonomic:") for s in free if not s.in_taxonomy)
+    dis = [draw_script("distracted", 0, i, hand, "right") for i in range(40)]
+    changes = [s for s in dis if s.change_to is not None]
+    assert 0.25 < len(changes) / len(dis) < 0.75 and all(s.change_to.label != s.pose.label for s in changes)
+    assert all(s.drift_m > 0 for s in dis) and sum(len(s.moves) for s in dis) > 10
+    with pytest.raises(ValueError, match="unknown condition"):
+        draw_script("sleepy", 0, 0, hand, "right")
+
+
+def test_the_person_lets_go_when_the_robot_holds_the_block_and_it_lands_where_the_robot_put_it():
+    w = ClosedLoopWorld("attentive", 0, 0)
+    t = w.presenting_since() + 1.0
+    w.update(t, state())
+    T_block = w.block_pose()
+    assert w.holding and T_block is not None
+    w.update(t + 0.1, state(attached=True))
+    assert w.block_state == "gripper" and w.released_at == pytest.approx(t + 0.1 + cl.RELEASE_DELAY_S)
+    w.update(t + 0.5, state(attached=True))
+    assert not w.truth(0).hands[0].holding  # the hand opened
+    # the block rides with the TCP from then on
+    q = Q_HOME.copy()
+    q[0] += 0.4
+    w.update(t + 0.6, state(q=q, attached=True))
+    moved = w.block_pose()[:3, 3]
+    local = np.linalg.inv(tcp_pose(Q_HOME)) @ T_block
+    assert np.allclose(moved, (tcp_pose(q) @ local)[:3, 3], atol=1e-9)
+    # the robot lets go: the block is where the stand-in says it fell
+    w.update(t + 0.7, state(q=q, attached=False, object_position=(0.3, -0.4, 0.02)))
+    assert w.block_state == "table" and np.allclose(w.landed, (0.3, -0.4, 0.02))
+    w.update(t + 3.0, state(q=q))
+    assert w.scene.hand_position("right")[2] < w.palm0[2] - 0.2  # the arm went back down to the side
+
+
+def test_a_planted_contact_is_counted_once_and_the_person_pulls_back():
+    w = ClosedLoopWorld("attentive", 0, 0)
+    t = w.presenting_since() + 1.0
+    w.update(t, state())
+    palm = w.scene.hand_position("right")
+    assert not w.check_contact(t, Q_HOME, GRIPPER_WIDTH_MAX)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = DOWN, palm + np.array([0.0, 0.0, 0.01])  # fingertips into the palm
+    q = ik_at(T)
+    assert w.check_contact(t, q, GRIPPER_WIDTH_MAX)
+    assert w.check_contact(t + 0.05, q, GRIPPER_WIDTH_MAX) and w.contacts == 1  # one touch, one count
+    assert [e.what for e in w.events] == ["gripper touched the hand", "person pulled back"]
+    w.update(t + cl.FLINCH_S + 0.2, state(q=q))
+    back = w.scene.hand_position("right") - palm
+    assert back[0] > 0.08  # towards the person
+    w.update(t + cl.FLINCH_S + cl.FLINCH_HOLD_S + cl.RETURN_S + 0.3, state(q=Q_HOME))
+    assert np.linalg.norm(w.scene.hand_position("right") - palm) < 0.02  # and offers it again
+
+
+def test_the_arm_between_camera_and_hand_occludes_it():
+    w = ClosedLoopWorld("attentive", 0, 0)
+    t = w.presenting_since() + 1.0
+    w.update(t, state())
+    body = w.track(0)
+    right = HAND_JOINTS["right"][1]
+    assert int(body.bodies[0].confidence[right]) >= 2
+    info = w.camera_info(0)
+    palm = w.scene.hand_position("right")
+    p = np.linalg.inv(w.T_cam) @ np.append(palm, 1.0)
+    u, v = int(info.fx * p[0] / p[2] + info.cx), int(info.fy * p[1] / p[2] + info.cy)
+
+    def seen(frame) -> int:
+        return int(np.count_nonzero(frame.depth[v - 7:v + 8, u - 7:u + 8]))
+
+    before = seen(w.depth(0, 0, body))
+    cam = w.T_cam[:3, 3]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = DOWN, cam + 0.55 * (palm - cam) - np.array([0.0, 0.0, 0.07])  # the Franka hand on the sight line
+    q = ik_at(T)
+    assert segment_blocked(cam, palm, robot_primitives(q, 0.0))
+    w.update(t + 0.1, state(q=q, width=0.0))
+    body = w.track(1)
+    assert int(body.bodies[0].confidence[right]) == CONFIDENCE_LOW
+    # the crop-only frame reads nothing where the arm hides the hand (it is nearer than the crop's window)
+    assert before > 100 and seen(w.depth(1, 1, body)) < 0.5 * before
+
+
+def test_depth_frames_cover_only_the_hands_and_the_classifier_reads_them():
+    from services.classifier.core import Classifier
+    from services.classifier.model import GraspModel
+
+    clf = Classifier(GraspModel.load())
+    right = 0
+    total = 0
+    for i in range(5):
+        w = ClosedLoopWorld("attentive", 7, i)
+        for k in range(3):
+            w.update(w.presenting_since() + 0.5 + 0.4 * k, state())
+            body = w.track(k)
+            frame = w.depth(k, k, body)
+            assert 0 < np.count_nonzero(frame.depth) < 0.5 * frame.depth.size
+            est = next(e for e in clf.classify(frame, body, w.camera_info(k)) if e.side == "right")
+            right += est.status == "ok" and est.label == w.script.label
+            total += 1
+    assert right / total >= 0.8
+
+
+def test_the_world_is_deterministic():
+    a, b = ClosedLoopWorld("distracted", 3, 4), ClosedLoopWorld("distracted", 3, 4)
+    for t in (0.5, 2.0, 4.0):
+        a.update(t, state())
+        b.update(t, state())
+    ba, bb = a.track(0), b.track(0)
+    assert np.array_equal(ba.bodies[0].positions, bb.bodies[0].positions)
+    assert np.array_equal(a.depth(0, 0, ba).depth, b.depth(0, 0, bb).depth)
+    assert load_panda() is load_panda()
