@@ -168,13 +168,14 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
 
 
 def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim_s: float, wall_s: float,
-               options: BenchOptions, cost: dict) -> dict:
-    """The trial's row: the TrialRecord's metrics, the world's account, the HandoverSim outcome."""
+               options: BenchOptions, cost: dict, clock_offset: float = 0.0) -> dict:
+    """The trial's row: the TrialRecord's metrics, the world's account, the HandoverSim outcome.
+    ``clock_offset``: the executive's clock at the world's time 0 (distributed runs)."""
     rec = record.model_dump(mode="json", exclude={"stamp_ns", "cell"}) if record is not None else {"outcome": "not_started"}
     start = None
     if record is not None and record.trial_duration_s is not None:
-        start = (record.stamp_ns / 1e9) - record.trial_duration_s
-    hs, hs_t = handoversim_outcome(record, world, start, options.handoversim_timeout_s)
+        start = (record.stamp_ns / 1e9) - clock_offset - record.trial_duration_s
+    hs, hs_t = handoversim_outcome(record, world, start, options.handoversim_timeout_s, clock_offset)
     landed = world.landed
     at_drop = landed is not None and float(np.linalg.norm(landed[:2] - DROP_XY)) <= DROP_TOLERANCE_M
     return {
@@ -187,12 +188,12 @@ def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim
 
 
 def handoversim_outcome(record: TrialRecord | None, world: ClosedLoopWorld, start: float | None,
-                        timeout_s: float) -> tuple[str, float | None]:
+                        timeout_s: float, clock_offset: float = 0.0) -> tuple[str, float | None]:
     """(outcome, seconds from first detection): the first of contact, drop or success within
-    ``timeout_s`` of the first detection of the hand, else timeout."""
+    ``timeout_s`` of the first detection of the hand (``start``, world time), else timeout."""
     if start is None:
         return "timeout", None
-    end = record.stamp_ns / 1e9 if record is not None else math.inf
+    end = record.stamp_ns / 1e9 - clock_offset if record is not None else math.inf
     candidates = []
     touch = next((e.t for e in world.events if e.what == "gripper touched the hand"), None)
     if touch is not None:

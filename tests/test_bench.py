@@ -137,3 +137,21 @@ def test_the_cli_runs_a_trial_and_refuses_bad_choices(tmp_path):
     assert res.exit_code == 0, res.output
     out = json.loads(res.output.strip().splitlines()[-1])
     assert out["trials"] == 1 and "ours" in out["table1"] and (tmp_path / "bench.png").is_file()
+
+
+def test_distributed_trials_through_the_real_processes_agree_with_lockstep(engines, tmp_path):
+    """One trial through the deployed processes over Zenoh (planner, classifier, robot_sim, tasker
+    as their own processes; the world in this one, in real time): the same person is taken as in
+    lockstep, with the block at the drop pose."""
+    from services.bench_distributed import LOOP, run_distributed
+    from tests.conftest import free_port_block
+
+    lock = b.run_trial(b.Job("ours", "attentive", 0, 0), engines, OPTIONS)
+    settings = Settings(launcher={"base_port": free_port_block(len(LOOP) + 2)}, cache_dir=tmp_path)
+    res = run_distributed(["ours"], ["attentive"], 1, 0, OPTIONS, settings=settings)
+    (row,) = res["rows"]
+    assert lock["handoversim"] == "success"
+    assert row["handoversim"] == "success" and row["tasker_outcome"] == "success" and row["block_at_drop"]
+    assert row["world_contacts"] == 0 and row["frames"] > 20
+    assert abs(row["trial_duration_s"] - lock["trial_duration_s"]) < 5.0
+    assert res["meta"]["mode"] == "distributed" and res["meta"]["realtime_factor"] < 1.5
