@@ -113,6 +113,7 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
     replies: list[PlanReply] = []
     record: TrialRecord | None = None
     plan_s: list[float] = []
+    contact_ops: list[str] = []
     classify_s = 0.0
     frames = 0
     t_cap = world.presenting_since() + options.max_trial_s + EXTRA_S
@@ -153,7 +154,10 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
         for i in range(ROBOT_STEPS):
             robot.step(TICK_S / ROBOT_STEPS)
             if i % CONTACT_EVERY == CONTACT_EVERY - 1:
+                before = world.contacts
                 world.check_contact(t + (i + 1) * TICK_S / ROBOT_STEPS, robot.q, robot.width)
+                if world.contacts > before:
+                    contact_ops.append(execu.trace[-1].operator if execu.trace else "")
         if plant is not None:
             plant(t, robot)
         k += 1
@@ -164,7 +168,7 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
     wall = time.perf_counter() - wall0
     return result_row(job, record, world, t_end, wall, options, {
         "frames": frames, "classify_wall_s": round(classify_s, 3), "plans": len(plan_s),
-        "plan_wall_s": round(sum(plan_s), 3), "ticks": k})
+        "plan_wall_s": round(sum(plan_s), 3), "ticks": k, "contact_operators": contact_ops})
 
 
 def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim_s: float, wall_s: float,

@@ -123,8 +123,16 @@ def test_a_planted_contact_is_counted_once_and_the_person_pulls_back():
     w.update(t + cl.FLINCH_S + 0.2, state(q=q))
     back = w.scene.hand_position("right") - palm
     assert back[0] > 0.08  # towards the person
-    w.update(t + cl.FLINCH_S + cl.FLINCH_HOLD_S + cl.RETURN_S + 0.3, state(q=Q_HOME))
-    assert np.linalg.norm(w.scene.hand_position("right") - palm) < 0.02  # and offers it again
+    # while the gripper stays where the hand was, the hand stays back
+    for k in range(1, 25):
+        w.update(t + cl.FLINCH_S + 0.1 * k, state(q=q))
+    assert w.scene.hand_position("right")[0] - palm[0] > 0.08
+    # once the robot has gone, the block is offered again where it was
+    t2 = t + cl.FLINCH_S + 2.5
+    for k in range(0, 20):
+        w.update(t2 + 0.1 * k, state(q=Q_HOME))
+    assert "person offered the block again" in [e.what for e in w.events]
+    assert np.linalg.norm(w.scene.hand_position("right") - palm) < 0.02
 
 
 def test_the_arm_between_camera_and_hand_occludes_it():

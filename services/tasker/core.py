@@ -77,6 +77,21 @@ TRUTH_TIMEOUT_S = 0.5
 """Truth older than this is not used for contacts."""
 
 
+def _voted(recent) -> GraspEstimate:
+    """The estimate that speaks for a hand: with a strict majority of the last ``pose_window``
+    estimates holding a block, the latest of those that hold one, else the latest.
+
+    Why a vote: as the arm reaches in, its fingers enter the crop around the hand, and now and
+    then one frame reads as an empty hand. Taken at face value, that one frame makes Wait for
+    human stop the arm mid-path and find new goals (seen in the closed-loop bench: pinch-side
+    approaches stopped and restarted six times). With three estimates, one odd frame is
+    outvoted, and a real change (the block taken, a new grasp) counts after two."""
+    holds = [e for e in recent if e.hand_has_obj and e.hand_pose is not None]
+    if 2 * len(holds) > len(recent):
+        return holds[-1]
+    return recent[-1]
+
+
 @dataclass
 class Seen:
     """A message and when the shell received it (the executive's clock, seconds)."""
@@ -361,19 +376,17 @@ class Executive:
                 tr["streak"] += 1
                 tr["motion"] = 0.0
                 observed.append(side)
-                if tr["seen"].hand_has_obj and tr["seen"].hand_pose is not None:
+                if _voted(tr["recent"]).hand_has_obj:
                     holding.append(side)
                 continue
             if fresh:
                 pos = np.asarray(est.hand_position, dtype=float)
                 tr["motion"] = float(np.linalg.norm(pos - tr["pos"])) if tr["pos"] is not None and tr["streak"] else math.inf
                 if tr["seen"] is not est:
-                    if tr["seen"] is not None and tr["seen"].label != est.label:
-                        tr["recent"].clear()  # a new grasp: its block sits elsewhere on the wrist
                     tr["recent"].append(est)
                 tr["pos"], tr["streak"], tr["seen"] = pos, tr["streak"] + 1, est
                 observed.append(side)
-                if est.hand_has_obj and est.hand_pose is not None:
+                if _voted(tr["recent"]).hand_has_obj:
                     holding.append(side)
             else:
                 tr["streak"], tr["motion"], tr["seen"] = 0, math.inf, None
@@ -386,15 +399,16 @@ class Executive:
         pool = over or holding or observed
         if self.target not in pool:
             self.target = pool[0] if pool else self.target
-        self.estimate = self._track[self.target]["seen"] if self.target in observed else None
+        self.estimate = _voted(self._track[self.target]["recent"]) if self.target in observed else None
         has = self.estimate is not None and self.target in holding
         self.T_object = self._steady_object(self.target) if has else None
         if has:
             self.last_holding_hand = self.now
 
     def _steady_object(self, side: str) -> np.ndarray | None:
-        """The block pose the plans use: of the last ``pose_window`` estimates of this hand, the
-        one whose block position lies nearest all the others (the medoid).
+        """The block pose the plans use: of the last ``pose_window`` estimates of this hand that
+        hold the voted class (see :func:`_voted`), the one whose block position lies nearest all
+        the others (the medoid).
 
         Why not the latest: the block pose is the class's nominal centre on the tracked wrist,
         and the body tracker now and then misplaces a hand by several centimetres for a few
@@ -404,7 +418,9 @@ class Executive:
         within two frames, and, unlike a mean, stays a pose
         the classifier actually reported."""
         tr = self._track[side]
-        poses = [T for T in (scene.object_pose(e) for e in tr["recent"]) if T is not None]
+        label = _voted(tr["recent"]).label
+        poses = [T for T in (scene.object_pose(e) for e in tr["recent"] if e.label == label and e.hand_has_obj)
+                 if T is not None]
         if not poses:
             return None
         if len(poses) < 3:

@@ -6,11 +6,12 @@ can. Each trial is one person (a subject the classifier never saw: population in
 and holds it out, and then:
 
 - **lets go** once the gripper holds the block (the robot stand-in reports ``object_attached``):
-  ``RELEASE_DELAY_S`` later the hand opens (the truth's ``holding`` turns false) and the arm
-  goes back to the person's side;
+  ``RELEASE_DELAY_S`` later the fingers open (the truth's ``holding`` turns false), the hand
+  draws back towards the body and the arm goes down to the person's side;
 - **pulls back on contact**: when the Franka hand or fingers touch the hand's skin (exact
   capsule-against-mesh distance, ``shared.panda.gripper_min_distance``), the hand jerks
-  ``FLINCH_M`` back towards the body, waits, and offers the block again where it was.
+  ``FLINCH_M`` back towards the body, waits, and offers the block again where it was once the
+  gripper is ``CLEAR_M`` away from there (nobody pushes a hand back into a gripper).
 
 The block lives in one of three places: the hand (its pose comes from the hand pose), the
 gripper (fixed in the TCP frame from the moment the robot attached it), or the table (where the
@@ -78,8 +79,14 @@ OFFER_Z_RANGE = (0.28, 0.50)
 RAISE_S = 1.0
 RELEASE_DELAY_S = 0.15
 """From the robot holding the block to the hand opening."""
-RETRACT_AFTER_S = 0.3
+OPEN_S = 0.25
+WITHDRAW_M = 0.15
+"""On letting go the hand first draws back this far towards the body (and a little up), clear of
+the gripper and the block, before the arm drops to the side."""
+RETRACT_AFTER_S = 0.5
 RETRACT_S = 1.2
+CLEAR_M = 0.25
+"""After a flinch, the hand comes back only once the gripper is this far from where it will be."""
 FLINCH_M = 0.12
 FLINCH_S = 0.35
 FLINCH_HOLD_S = 1.0
@@ -250,6 +257,8 @@ class ClosedLoopWorld:
         self._in_contact = False
         self._contact_key = None
         self._flinch_until = -math.inf
+        self._flinch_back: tuple[float, np.ndarray] | None = None
+        """(earliest time, displacement) of a flinch not yet undone."""
         self._present_T: np.ndarray | None = None
         self.robot_q: np.ndarray | None = None
         self.robot_width = 0.08
@@ -264,7 +273,8 @@ class ClosedLoopWorld:
         if s.change_at is not None and t >= s.change_at + 0.3:
             pose = s.change_to
         if self.released_at is not None and t >= self.released_at:
-            pose = dataclasses.replace(pose, block=None, label="others")
+            opened = 1.0 - _smooth((t - self.released_at) / OPEN_S)  # letting go: the fingers open
+            pose = dataclasses.replace(pose, block=None, label="others", angles=pose.angles * opened)
         return pose
 
     def palm_at(self, t: float) -> np.ndarray:
@@ -327,6 +337,8 @@ class ClosedLoopWorld:
                     self._block_local = np.linalg.inv(T_tcp) @ T_block
                 self.block_state = "gripper"
                 self.released_at = t + RELEASE_DELAY_S
+                self.moves.append(Move(self.released_at, RETRACT_AFTER_S, WITHDRAW_M * _BACK))
+                self._flinch_back = None
                 self.events.append(Event(t, "robot holds the block"))
             elif self.block_state == "gripper" and not robot.object_attached:
                 self.block_state = "table"
@@ -338,6 +350,13 @@ class ClosedLoopWorld:
             elif self.block_state == "table" and self.landed is not None and self._block_T is not None:
                 self._block_T = self._block_T.copy()
                 self._block_T[:3, 3] = self.landed
+            if self._flinch_back is not None and t >= self._flinch_back[0]:
+                home = self.palm_at(t) - self._flinch_back[1]  # where the hand will offer the block again
+                if np.linalg.norm(T_tcp[:3, 3] - home) > CLEAR_M:
+                    self.moves.append(Move(t, RETURN_S, -self._flinch_back[1]))
+                    self._flinch_until = t + RETURN_S
+                    self._flinch_back = None
+                    self.events.append(Event(t, "person offered the block again"))
         self.scene = self._compose(t)
 
     def check_contact(self, t: float, q, width: float) -> bool:
@@ -363,10 +382,9 @@ class ClosedLoopWorld:
         if touching and not self._in_contact:
             self.contacts += 1
             self.events.append(Event(t, "gripper touched the hand"))
-            if t >= self._flinch_until and self.released_at is None:
+            if t >= self._flinch_until and self._flinch_back is None and self.released_at is None:
                 self.moves.append(Move(t, FLINCH_S, FLINCH_M * _BACK))
-                self.moves.append(Move(t + FLINCH_S + FLINCH_HOLD_S, RETURN_S, -FLINCH_M * _BACK))
-                self._flinch_until = t + FLINCH_S + FLINCH_HOLD_S + RETURN_S
+                self._flinch_back = (t + FLINCH_S + FLINCH_HOLD_S, FLINCH_M * _BACK)
                 self.events.append(Event(t, "person pulled back"))
         self._in_contact = touching
         return touching
