@@ -233,7 +233,19 @@ def _init(settings_json: str) -> None:
 
 def _work(args) -> dict:
     job, options = args
-    return run_trial(job, _ENGINES, options)
+    return _guarded(job, _ENGINES, options)
+
+
+def _guarded(job: Job, engines: Engines, options: BenchOptions) -> dict:
+    """run_trial, with a trial that raises kept as an ``error`` row (with the reason) rather
+    than ending a run of hundreds: the tables count it, and the reason says what to fix."""
+    try:
+        return run_trial(job, engines, options)
+    except Exception as exc:  # noqa: BLE001 - any bug in one trial must not lose the others
+        return {"method": job.method, "condition": job.condition, "index": job.index, "seed": job.seed,
+                "tasker_outcome": "error", "handoversim": "error", "error": f"{type(exc).__name__}: {exc}",
+                "handoversim_time_s": None, "world_contacts": 0, "block_at_drop": False, "sim_s": 0.0, "wall_s": 0.0,
+                "person": {}, "events": [], "contact_operators": []}
 
 
 def run(jobs_: list[Job], settings: Settings | None = None, workers: int = 2,
@@ -243,7 +255,7 @@ def run(jobs_: list[Job], settings: Settings | None = None, workers: int = 2,
     if workers <= 1:
         engines = Engines(settings)
         for j in jobs_:
-            yield run_trial(j, engines, options)
+            yield _guarded(j, engines, options)
         return
     ctx = mp.get_context("fork")
     with ctx.Pool(workers, initializer=_init, initargs=(settings.model_dump_json(),)) as pool:

@@ -67,6 +67,7 @@ def aggregate(rows: Iterable[dict]) -> dict:
         "completed": _ratio(sum(r.get("tasker_outcome") == "success" for r in rows), n),
         **{f"hs_{o}": _ratio(hs[o], n) for o in OUTCOMES},
         "hs_success_time_s": _mean(hs_t),
+        "errors": sum(r["handoversim"] == "error" for r in rows),
         "hand_contacts": sum(r.get("world_contacts") or 0 for r in rows),
         "trials_with_contact": sum((r.get("world_contacts") or 0) > 0 for r in rows),
         "grasp_attempts": attempts, "plans_followed": followed,

@@ -192,3 +192,11 @@ def test_the_world_is_deterministic():
     assert np.array_equal(ba.bodies[0].positions, bb.bodies[0].positions)
     assert np.array_equal(a.depth(0, 0, ba).depth, b.depth(0, 0, bb).depth)
     assert load_panda() is load_panda()
+
+
+def test_drift_and_repositions_never_take_the_wrist_out_of_reach():
+    # distracted person 14 of seed 0 drifts and moves far enough to overstretch without the clamp
+    for i in (14, *range(0, 50, 7)):
+        w = ClosedLoopWorld("distracted", 0, i)
+        for k in range(0, 450, 5):
+            w.update(0.1 * k, None)  # raises ValueError when an arm cannot reach its wrist

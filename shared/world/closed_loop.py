@@ -85,6 +85,8 @@ WITHDRAW_M = 0.15
 the gripper and the block, before the arm drops to the side."""
 RETRACT_AFTER_S = 0.5
 RETRACT_S = 1.2
+REACH_LIMIT = 0.97
+"""The wrist stays within this fraction of the arm's length from the shoulder."""
 CLEAR_M = 0.25
 """After a flinch, the hand comes back only once the gripper is this far from where it will be."""
 FLINCH_M = 0.12
@@ -306,12 +308,28 @@ class ClosedLoopWorld:
             return _slerp(self._present_T, rest, _smooth((t - self.released_at - RETRACT_AFTER_S) / RETRACT_S))
         return T
 
+    def _reachable(self, T: np.ndarray) -> np.ndarray:
+        """``T`` with its wrist pulled in along the line to the shoulder to within ``REACH_LIMIT``
+        of the arm's length: drift, repositions and flinches add up, and a person stretches
+        only so far."""
+        d = BodyDims.of(self.subject)
+        s = 1.0 if self.side == "left" else -1.0
+        shoulder = self.person.T() @ np.array([0.0, s * d.shoulder_half_width, d.shoulder_height, 1.0])
+        v = T[:3, 3] - shoulder[:3]
+        n = float(np.linalg.norm(v))
+        most = REACH_LIMIT * (d.upper_arm + d.forearm)
+        if n <= most:
+            return T
+        T = T.copy()
+        T[:3, 3] = shoulder[:3] + v * (most / n)
+        return T
+
     def _compose(self, t: float) -> Scene:
         pose = self.pose_at(t)
         if self.block_state != "hand" and pose.block is not None:
             pose = dataclasses.replace(pose, block=None)
-        return compose(self.subject, self.hand, self.person, {self.side: HandState(pose, self._wrist(t, pose))},
-                       self.T_cam, self.mode)
+        return compose(self.subject, self.hand, self.person,
+                       {self.side: HandState(pose, self._reachable(self._wrist(t, pose)))}, self.T_cam, self.mode)
 
     @property
     def holding(self) -> bool:
