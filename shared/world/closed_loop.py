@@ -76,13 +76,18 @@ SUBJECT_BASE = 5000
 IN_TAXONOMY_SHARE = 0.77
 """Share of freeform grasps inside the taxonomy (the paper's user study)."""
 OFFER_Z_RANGE = (0.28, 0.50)
+DRIFT_M = (0.015, 0.035)
+DRIFT_HZ = (0.05, 0.15)
+"""A distracted person's hand wanders (amplitude, m; frequency, Hz): up to ~3 cm/s, slow
+enough that they do not notice, fast enough to carry the block off a plan within a second."""
 RAISE_S = 1.0
 RELEASE_DELAY_S = 0.15
 """From the robot holding the block to the hand opening."""
 OPEN_S = 0.25
 WITHDRAW_M = 0.15
-"""On letting go the hand first draws back this far towards the body (and a little up), clear of
-the gripper and the block, before the arm drops to the side."""
+"""On letting go the hand first draws back this far towards the body (and a little up), away
+from the gripper, which came from the robot's side; then the fingers open and the arm drops to
+the side. (Only gripper-hand contact counts: the skin passing through the block does not.)"""
 RETRACT_AFTER_S = 0.5
 RETRACT_S = 1.2
 REACH_LIMIT = 0.97
@@ -173,8 +178,8 @@ def draw_script(condition: str, seed: int, index: int, hand: HandModel, side: st
         other = [c for c in HOLDING_CLASSES if c != pose.label]
         change_to = sample_pose(other[int(rng.integers(len(other)))], hand, side, rng)
         change_at = present + float(rng.uniform(1.5, 5.0))
-    return Script(condition, index, pose, True, rest_s, offset, 0.004, moves, float(rng.uniform(0.02, 0.05)),
-                  float(rng.uniform(0.1, 0.25)), change_at, change_to, phase)
+    return Script(condition, index, pose, True, rest_s, offset, 0.004, moves, float(rng.uniform(*DRIFT_M)),
+                  float(rng.uniform(*DRIFT_HZ)), change_at, change_to, phase)
 
 
 def offer_height(subj) -> float:
@@ -275,7 +280,8 @@ class ClosedLoopWorld:
         if s.change_at is not None and t >= s.change_at + 0.3:
             pose = s.change_to
         if self.released_at is not None and t >= self.released_at:
-            opened = 1.0 - _smooth((t - self.released_at) / OPEN_S)  # letting go: the fingers open
+            # letting go: the hand draws back as it is, then the fingers open
+            opened = 1.0 - _smooth((t - self.released_at - RETRACT_AFTER_S) / OPEN_S)
             pose = dataclasses.replace(pose, block=None, label="others", angles=pose.angles * opened)
         return pose
 
