@@ -225,6 +225,9 @@ class Executive:
         self.last_holding_hand = -math.inf
         # memory objects behind the memory predicates
         self.goal: Goal | None = None
+        self.retreat: Trajectory | None = None
+        """The approach backwards of the last goal given up at or past its standoff (a failed
+        grasp): Avoid human backs out along it before it plans home."""
         self.goals: GoalSet | None = None
         self.motion: Motion | None = None
         self.gripper: GripCommand | None = None
@@ -327,6 +330,7 @@ class Executive:
         if self.trial is not None:
             self.finish("aborted")
         self.discard_goal(why)
+        self.retreat = None
         self.discard_goals(why)
         self.pending = None
         self.replies.clear()
@@ -419,7 +423,7 @@ class Executive:
         the classifier actually reported."""
         tr = self._track[side]
         label = _voted(tr["recent"]).label
-        poses = [T for T in (scene.object_pose(e) for e in tr["recent"] if e.label == label and e.hand_has_obj)
+        poses = [T for T in (scene.object_pose(e, self.method) for e in tr["recent"] if e.label == label and e.hand_has_obj)
                  if T is not None]
         if not poses:
             return None
@@ -782,9 +786,13 @@ class Executive:
         self.goal = Goal(cand, res.trajectory, res.approach, goals.object_position.copy(),
                          pose_matrix(cand.standoff_pose), pose_matrix(cand.grasp_pose), goals.method)
         goals.used = True
+        self.retreat = None
         self.memory["has_goal"] = True
 
     def discard_goal(self, why: str) -> None:
+        g = self.goal
+        if g is not None and (g.grasped or g.reached) and not g.retreated and not self.memory["has_obj"]:
+            self.retreat = g.retreat  # the way out of the hand's space, should Avoid human need it
         self.goal = None
         self.memory["has_goal"] = False
 

@@ -76,6 +76,14 @@ def wait_for_human(x: Executive) -> Status:
 def avoid_human(x: Executive) -> Status:
     """A hand within 20 cm outside the approach cone: back off to home."""
     x.note = "too close to a hand: backing off home"
+    r = x.retreat
+    if r is not None:  # a grasp just failed with the fingers around the hand: out the way it came in first
+        if x.motion_active("retreat") or x.at_start(r) or (x.motion is not None and x.motion.trajectory_id == r.trajectory_id):
+            x.note = "too close to a hand: backing out along the approach"
+            status = x.move(r, "retreat")
+            if status is RUNNING:
+                return RUNNING
+        x.retreat = None
     if x.at_home() and not x.motion_active("home"):
         return DONE
     if not x.halt(keep=("home",)):

@@ -4,7 +4,8 @@ The block's pose is never measured at run time (the paper's point: under the fin
 estimator fails). So the tasker puts it where the classified grasp puts it: the class's nominal
 block centre (shared.taxonomy ``CanonicalFrame.nominal_center``, mirrored for the left hand) in
 the tracked wrist frame, with the block's axes along the wrist's. That is also where the
-classifier's ``grasp_pose`` was computed for, so the estimate and the plan agree.
+classifier's ``grasp_pose`` was computed for, so the estimate and the plan agree. The baseline
+methods, which have no grasp classification, put it at the classes' mean centre instead.
 
 Obstacles (panda_link0), from the body tracker's latest frame and the camera's pose:
 
@@ -45,18 +46,26 @@ TABLE_CENTER = (0.45, 0.0, -0.025)
 TABLE_SIZE = (1.9, 1.6, 0.05)
 """x from -0.5 (behind the base) to 1.4 m (under the person), 1.6 m wide, top at z = 0."""
 CAMERA_BOX = (0.10, 0.10, 0.05)
-DEFAULT_CLASS = "on-open-palm"
-"""Whose nominal block centre to use when the label is not a holding class (simple method)."""
+AGNOSTIC_CENTER = np.mean([CANONICAL_FRAMES[c].nominal_center for c in HOLDING_CLASSES], axis=0)
+"""Where a block sits in a hand (wrist frame) when the grasp is not known: the mean of the five
+holding classes' nominal centres. The baselines use it: they have no grasp classification, and
+knowing where the block sits for each grasp is part of what classification buys (Yang et al.'s
+point). Only ``ours`` places the block by the classified grasp."""
 
 
-def object_pose(estimate: GraspEstimate) -> np.ndarray | None:
-    """The block pose (4x4, panda_link0) this estimate implies, or None without a wrist pose."""
+def object_pose(estimate: GraspEstimate, method: str = "ours") -> np.ndarray | None:
+    """The block pose (4x4, panda_link0) this estimate implies for ``method``, or None without a
+    wrist pose: ``ours`` at the classified grasp's nominal centre, the baselines at
+    AGNOSTIC_CENTER."""
     if estimate.hand_pose is None:
         return None
     T_wrist = pose_matrix(estimate.hand_pose)
-    label = estimate.label if estimate.label in HOLDING_CLASSES else DEFAULT_CLASS
+    if method == "ours" and estimate.label in HOLDING_CLASSES:
+        center = CANONICAL_FRAMES[estimate.label].nominal_center
+    else:
+        center = AGNOSTIC_CENTER
     T = T_wrist.copy()
-    T[:3, 3] = T_wrist[:3, 3] + T_wrist[:3, :3] @ _mirror(CANONICAL_FRAMES[label].nominal_center, estimate.side)
+    T[:3, 3] = T_wrist[:3, 3] + T_wrist[:3, :3] @ _mirror(center, estimate.side)
     return T
 
 
