@@ -51,7 +51,7 @@ from services.tasker.core import Executive, Observation, PlanReply, Seen
 from shared.messages import PlanRequest, RobotCommand, TrialRecord
 from shared.panda import tcp_pose
 from shared.settings import Settings
-from shared.world.closed_loop import CONDITIONS, ClosedLoopWorld
+from shared.world.closed_loop import ClosedLoopWorld
 
 METHODS = ("ours", "simple", "handpose")
 TICK_S = 0.1
@@ -77,6 +77,9 @@ class BenchOptions:
     handoversim_timeout_s: float = HANDOVERSIM_TIMEOUT_S
 
 
+DEFAULT_OPTIONS = BenchOptions()
+
+
 @dataclass
 class Job:
     method: str
@@ -94,7 +97,7 @@ class Engines:
         self.planner = Planner(settings.planner)
 
 
-def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions(),
+def run_trial(job: Job, engines: Engines, options: BenchOptions = DEFAULT_OPTIONS,
               plant: Callable[[float, RobotSim], None] | None = None) -> dict:
     """One closed-loop trial; its result as a JSON-ready dict (see :func:`handoversim_outcome`).
 
@@ -108,7 +111,7 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
     robot = RobotSim(s.robot_sim)
     execu = Executive(tasker, cell=s.cell, method=job.method, scenario=job.condition)
     clf = Classifier(engines.model, s.classifier)
-    every = max(1, int(round(1.0 / (options.camera_hz * TICK_S))))
+    every = max(1, round(1.0 / (options.camera_hz * TICK_S)))
     obs = Observation()
     replies: list[PlanReply] = []
     record: TrialRecord | None = None
@@ -121,7 +124,7 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
     t = 0.0
     while t <= t_cap:
         t = k * TICK_S
-        stamp = int(round(t * 1e9))
+        stamp = round(t * 1e9)
         state = robot.state(stamp, s.cell)
         world.update(t, state)
         truth = world.truth(stamp)
@@ -164,7 +167,7 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = BenchOptions()
         if record is not None:
             break
     t_end = k * TICK_S
-    world.update(t_end, robot.state(int(round(t_end * 1e9)), s.cell))  # see where the block went
+    world.update(t_end, robot.state(round(t_end * 1e9), s.cell))  # see where the block went
     wall = time.perf_counter() - wall0
     return result_row(job, record, world, t_end, wall, options, {
         "frames": frames, "classify_wall_s": round(classify_s, 3), "plans": len(plan_s),
@@ -249,7 +252,7 @@ def _guarded(job: Job, engines: Engines, options: BenchOptions) -> dict:
 
 
 def run(jobs_: list[Job], settings: Settings | None = None, workers: int = 2,
-        options: BenchOptions = BenchOptions()) -> Iterator[dict]:
+        options: BenchOptions = DEFAULT_OPTIONS) -> Iterator[dict]:
     """Run ``jobs_`` over ``workers`` processes (1: in this process); rows as trials finish."""
     settings = settings or Settings()
     if workers <= 1:
@@ -262,7 +265,7 @@ def run(jobs_: list[Job], settings: Settings | None = None, workers: int = 2,
         yield from pool.imap_unordered(_work, [(j, options) for j in jobs_])
 
 
-def run_bench(methods, conditions, trials: int, seed: int, workers: int = 2, options: BenchOptions = BenchOptions(),
+def run_bench(methods, conditions, trials: int, seed: int, workers: int = 2, options: BenchOptions = DEFAULT_OPTIONS,
               settings: Settings | None = None, progress: Callable[[dict], None] | None = None) -> dict:
     """Every job, the rows in job order, and the run's speed: simulated seconds over wall
     seconds for the whole run (``realtime_factor``) and per worker (sum of each trial's own)."""

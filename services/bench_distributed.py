@@ -23,7 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from services.bench import EXTRA_S, BenchOptions, Job, jobs, result_row
+from services.bench import DEFAULT_OPTIONS, EXTRA_S, BenchOptions, Job, jobs, result_row
 from services.launcher import Launcher, joining
 from shared import topics
 from shared.bus import Bus, wait_for
@@ -73,7 +73,7 @@ class _Inputs:
         self.trial_id = m.trial_id
 
 
-def run_distributed(methods, conditions, trials: int, seed: int, options: BenchOptions = BenchOptions(),
+def run_distributed(methods, conditions, trials: int, seed: int, options: BenchOptions = DEFAULT_OPTIONS,
                     settings: Settings | None = None, progress: Callable[[dict], None] | None = None,
                     log: Callable[[str], None] | None = None, camera_hz: float = CAMERA_HZ) -> dict:
     """Run the jobs one after another through the real processes; rows and meta as run_bench."""

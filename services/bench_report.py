@@ -150,8 +150,7 @@ def write(out: Path, rows: list[dict], meta: dict) -> dict[str, str]:
         "plot": out / "bench.png",
     }
     with open(files["trials"], "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
+        f.writelines(json.dumps(r) + "\n" for r in rows)
     files["table1_md"].write_text(markdown(t))
     files["table1_csv"].write_text(_csv(t["table1"], PAPER_TABLE_I, "method"))
     files["table2_csv"].write_text(_csv(t["table2"], PAPER_TABLE_II if t["table2_method"] == "ours" else {}, "condition"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -40,10 +40,9 @@ def bench(
 ) -> None:
     """Closed-loop handover trials: the simulated person presents a block and reacts to the robot.
 
-    Lockstep (default): the real cores (world render -> classifier on ONNX -> tasker -> planner -> robot stand-in) on
-    a simulated clock, many times faster than real time. Writes Table I (per method) and Table II (per condition) with
-    the paper's numbers beside ours, HandoverSim-style outcomes per trial (success, hand contact, object drop, timeout
-    at 13 s), and a plot. --distributed runs a few trials through the deployed processes instead.
+    Lockstep (default): the real cores (world render -> classifier on ONNX -> tasker -> planner -> robot stand-in) on a simulated clock, many times faster than real time, in --workers processes.
+
+    Writes Table I (per method) and Table II (per condition) as markdown and CSV with the paper's numbers beside ours, HandoverSim-style outcomes per trial (success, hand contact, object drop, timeout at 13 s), trials.jsonl and a plot, under --out. --distributed runs the trials through the deployed processes over Zenoh instead, in real time.
     """
     from services import bench as b
     from services import bench_report as report

@@ -129,7 +129,7 @@ def test_a_planted_contact_is_counted_once_and_the_person_pulls_back():
     assert w.scene.hand_position("right")[0] - palm[0] > 0.08
     # once the robot has gone, the block is offered again where it was
     t2 = t + cl.FLINCH_S + 2.5
-    for k in range(0, 20):
+    for k in range(20):
         w.update(t2 + 0.1 * k, state(q=Q_HOME))
     assert "person offered the block again" in [e.what for e in w.events]
     assert np.linalg.norm(w.scene.hand_position("right") - palm) < 0.02

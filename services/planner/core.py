@@ -31,11 +31,17 @@ import numpy as np
 
 from services.planner import timing
 from services.planner.approach import straight_approach
-from services.planner.candidates import (Candidate, feasible_goals, handpose_grasp, ours_grasp, simple_grasp)
-from shared.geometry import pose_matrix
+from services.planner.candidates import (
+    Candidate,
+    feasible_goals,
+    handpose_grasp,
+    ours_grasp,
+    simple_grasp,
+)
 from services.planner.ik import IKSolver
 from services.planner.rrt import plan as plan_joint
 from services.planner.scene import BLOCK, build_scene, camera_position, obstacle_center
+from shared.geometry import pose_matrix
 from shared.messages import Box, PlanRequest, PlanResult
 from shared.panda import GRIPPER_WIDTH_MAX, Q_MAX, Q_MIN
 from shared.settings import PlannerSettings

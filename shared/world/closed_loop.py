@@ -46,31 +46,53 @@ import numpy as np
 from shared.body import CONFIDENCE_LOW, HAND_JOINTS
 from shared.geometry import matrix_pose
 from shared.handcrop import CROP_RADIUS, crop_box
-from shared.messages import BodyFrame, CameraInfo, DepthFrame, RobotState, Truth, TruthHand
+from shared.messages import (
+    BodyFrame,
+    CameraInfo,
+    DepthFrame,
+    RobotState,
+    Truth,
+    TruthHand,
+)
 from shared.panda import gripper_min_distance, tcp_pose
 from shared.taxonomy import HOLDING_CLASSES
-from shared.world.camera import WFOV_2X2BINNED, Primitives, depth_mode, render_depth, sensor_noise_for_crop
+from shared.world.camera import (
+    WFOV_2X2BINNED,
+    Primitives,
+    depth_mode,
+    render_depth,
+    sensor_noise_for_crop,
+)
 from shared.world.episodes import CAMERA_TARGET, _slerp, _smooth, handover_point
 from shared.world.hand import BodyDims, HandModel, subject
 from shared.world.poses import HandPose, sample_pose, sample_untaxonomic_pose
 from shared.world.robot import robot_primitives, segment_blocked
-from shared.world.scene import TABLE_HEIGHT, HandState, Person, Scene, compose, look_at, place_hand, rest_wrist
+from shared.world.scene import (
+    TABLE_HEIGHT,
+    HandState,
+    Person,
+    Scene,
+    compose,
+    look_at,
+    place_hand,
+    rest_wrist,
+)
 from shared.world.tracker import DEFAULT_TRACKER, BodyTracker, body_frame
 
 CONDITIONS = ("attentive", "freeform", "distracted")
+"""The person models, after the paper's user-study conditions."""
 CAMERA_POSITION = (0.1, -0.45, 0.40)
 """The Kinect of the closed-loop cell: on the robot's side, off to its right and below the arm's
 home pose. The recorded episodes' camera (0.0, -0.45, 0.62) looks past the gripper at home, and
 for tall subjects, who hold the block high, the gripper cut into the crop around the hand (the
 sight line came within 0 cm of it); from here it keeps at least 6 cm clear over 20 subjects
 (checked with ``robot.segment_blocked``), inside the dataset's camera range."""
-"""The person models, after the paper's user-study conditions."""
 DEPTH_MODE = WFOV_2X2BINNED.name
 """The closed-loop Kinect runs in its wide binned mode (512 x 512 over 120 degrees): it sees the
 whole cell and has a quarter of NFOV unbinned's pixels per degree, so a crop costs about a
 quarter to render and to cut, which is what lets the bench run many times faster than real
-time. The classifier was trained on NFOV unbinned crops; on this mode's crops of closed-loop
-subjects it scores within a couple of points of that (tests/test_closed_loop.py checks it)."""
+time. The classifier was trained on NFOV unbinned crops; on 75 closed-loop frames it read
+97.3 % right in this mode against 98.7 % in NFOV (tests/test_closed_loop.py holds it to 80 %)."""
 SUBJECT_BASE = 5000
 """Bench subjects are population indices 5000 + trial: the dataset's are 0..N, episodes' 100+."""
 IN_TAXONOMY_SHARE = 0.77
@@ -469,7 +491,7 @@ class ClosedLoopWorld:
         prims = self._prims_base().transformed(self.scene.T_camera_base)
         r = self.crop_radius
         for b in body.bodies:
-            for side, chain in HAND_JOINTS.items():
+            for chain in HAND_JOINTS.values():
                 if int(b.confidence[chain[1]]) == 0:
                     continue
                 hc = np.asarray(b.positions[chain[1]], dtype=float)

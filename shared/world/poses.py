@@ -110,7 +110,7 @@ class Block:
         T[:3, :3], T[:3, 3] = self.rotation, self.center
         return T
 
-    def mirrored(self) -> "Block":
+    def mirrored(self) -> Block:
         M = np.diag([1.0, -1.0, 1.0])
         return Block(self.size, mirror(self.center), M @ self.rotation @ M)
 
