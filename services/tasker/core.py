@@ -418,9 +418,8 @@ class Executive:
         and the body tracker now and then misplaces a hand by several centimetres for a few
         frames. A plan made for such a frame puts the fingers where the person's fingers are
         (seen in the closed-loop bench as gripper-hand contacts). The medoid of a short window
-        ignores a misplacement shorter than half the window (one frame in three), follows a real move
-        within two frames, and, unlike a mean, stays a pose
-        the classifier actually reported."""
+        ignores a misplacement shorter than half the window (one frame in three), follows a real
+        move within two frames, and, unlike a mean, stays a pose the classifier reported."""
         tr = self._track[side]
         label = _voted(tr["recent"]).label
         poses = [T for T in (scene.object_pose(e, self.method) for e in tr["recent"] if e.label == label and e.hand_has_obj)
