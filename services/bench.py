@@ -183,8 +183,7 @@ def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim
     if record is not None and record.trial_duration_s is not None:
         start = (record.stamp_ns / 1e9) - clock_offset - record.trial_duration_s
     hs, hs_t = handoversim_outcome(record, world, start, options.handoversim_timeout_s, clock_offset)
-    landed = world.landed
-    at_drop = landed is not None and float(np.linalg.norm(landed[:2] - DROP_XY)) <= DROP_TOLERANCE_M
+    at_drop = block_at_drop(world)
     return {
         "method": job.method, "condition": job.condition, "index": job.index, "seed": job.seed,
         **{("tasker_outcome" if k == "outcome" else k): v for k, v in rec.items()},
@@ -192,6 +191,12 @@ def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim
         "block_at_drop": at_drop, "detected_at_s": start, "sim_s": round(sim_s, 2), "wall_s": round(wall_s, 3),
         "person": world.summary(), "events": [(round(e.t, 2), e.what) for e in world.events][:40], **cost,
     }
+
+
+def block_at_drop(world: ClosedLoopWorld) -> bool:
+    """The robot put the block down within DROP_TOLERANCE_M of the drop pose (horizontally)."""
+    landed = world.landed
+    return landed is not None and float(np.linalg.norm(landed[:2] - DROP_XY)) <= DROP_TOLERANCE_M
 
 
 def handoversim_outcome(record: TrialRecord | None, world: ClosedLoopWorld, start: float | None,
@@ -205,8 +210,7 @@ def handoversim_outcome(record: TrialRecord | None, world: ClosedLoopWorld, star
     touch = next((e.t for e in world.events if e.what == "gripper touched the hand"), None)
     if touch is not None:
         candidates.append((touch, "contact"))
-    landed = world.landed
-    at_drop = landed is not None and float(np.linalg.norm(landed[:2] - DROP_XY)) <= DROP_TOLERANCE_M
+    at_drop = block_at_drop(world)
     released = next((e.t for e in world.events if e.what == "robot released the block"), None)
     if record is not None and record.outcome == "success" and at_drop:
         candidates.append((end, "success"))

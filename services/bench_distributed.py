@@ -24,7 +24,7 @@ from collections.abc import Callable
 import numpy as np
 
 from services.bench import DEFAULT_OPTIONS, EXTRA_S, BenchOptions, Job, jobs, result_row
-from services.launcher import Launcher, joining
+from services.launcher import Launcher, joining, section_env
 from shared import topics
 from shared.bus import Bus, wait_for
 from shared.health import HealthMonitor
@@ -46,9 +46,7 @@ def _env(settings: Settings, options: BenchOptions) -> dict[str, str]:
     tasker = settings.tasker.model_copy(update={"trial_timeout_s": options.max_trial_s, "scenario": "closed-loop"})
     sections = {"tasker": tasker, "planner": settings.planner, "classifier": settings.classifier,
                 "robot_sim": settings.robot_sim}
-    env = {f"HANDOVER_{name.upper()}": model.model_dump_json() for name, model in sections.items()}
-    env["HANDOVER_LOG_LEVEL"] = "WARNING"
-    return env
+    return section_env(sections, "WARNING")
 
 
 class _Inputs:

@@ -127,16 +127,13 @@ def markdown(t: dict) -> str:
 
 
 def _csv(table: dict, paper: dict, key_name: str) -> str:
+    rows = [{key_name: key, **agg, **{f"paper_{k}": (paper.get(key) or {}).get(k) for k in PAPER_KEYS}}
+            for key, agg in table.items()]
     buf = io.StringIO()
-    fields = None
-    w = None
-    for key, agg in table.items():
-        row = {key_name: key, **agg, **{f"paper_{k}": (paper.get(key) or {}).get(k) for k in PAPER_KEYS}}
-        if w is None:
-            fields = list(row)
-            w = csv.DictWriter(buf, fieldnames=fields)
-            w.writeheader()
-        w.writerow(row)
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
     return buf.getvalue()
 
 

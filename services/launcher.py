@@ -42,6 +42,14 @@ def joining(settings: Settings, peers) -> Settings:
     return settings.model_copy(update={"bus": settings.bus.model_copy(update={"connect": list(peers), "listen": []})})
 
 
+def section_env(sections: dict, log_level: str) -> dict[str, str]:
+    """The environment that hands children a run's settings: each section as one JSON variable
+    (``HANDOVER_PLANNER='{...}'``) and the log level; the launcher adds the bus and the cell."""
+    env = {f"HANDOVER_{name.upper()}": model.model_dump_json() for name, model in sections.items()}
+    env["HANDOVER_LOG_LEVEL"] = log_level
+    return env
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)

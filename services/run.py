@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from services.launcher import Launcher, joining
+from services.launcher import Launcher, joining, section_env
 from shared import topics
 from shared.bus import Bus, wait_for
 from shared.feed import open_feed
@@ -51,9 +51,7 @@ def child_settings(settings: Settings, feed: Path, method: str) -> dict[str, str
     tasker = settings.tasker.model_copy(update={"method": method, "scenario": feed.stem})
     sections = {"replay": replay, "tasker": tasker, "planner": settings.planner, "classifier": settings.classifier,
                 "robot_sim": settings.robot_sim}
-    env = {f"HANDOVER_{name.upper()}": model.model_dump_json() for name, model in sections.items()}
-    env["HANDOVER_LOG_LEVEL"] = settings.log_level
-    return env
+    return section_env(sections, settings.log_level)
 
 
 def run_feed(feed: Path, method: str = "ours", settings: Settings | None = None,

@@ -890,6 +890,13 @@ class FeedReader:
             dec = self._decoders[channel_id] = _decoder_for(self._summary.schemas[ch.schema_id])
         return dec(data)
 
+    def _decode(self, topic: str, record, index: int) -> Message | None:
+        """:meth:`_convert`, with any failure refused as a FeedError naming the topic and time."""
+        try:
+            return self._convert(topic, record, index)
+        except Exception as exc:
+            raise FeedError(self.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
+
     def _convert(self, topic: str, record, index: int) -> Message | None:
         """Our message for one MCAP message record (None for /tf_static, folded into CameraInfo)."""
         if topic == DEPTH_TOPIC:
@@ -985,10 +992,7 @@ class FeedReader:
             st[2] = max(st[2], record.log_time)
             if topic == TF_STATIC_TOPIC:
                 continue
-            try:
-                msg = self._convert(topic, record, index)
-            except Exception as exc:
-                raise FeedError(self.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
+            msg = self._decode(topic, record, index)
             if topic == DEPTH_TOPIC:
                 index += 1
                 frames.append((msg.width, msg.height, msg.frame_id))
@@ -1084,10 +1088,7 @@ class FeedReader:
             messages = self._reader.iter_messages(topics=wanted, log_time_order=True)
             for _schema, channel, record in messages:
                 topic = channel.topic
-                try:
-                    msg = self._convert(topic, record, index)
-                except Exception as exc:
-                    raise FeedError(self.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
+                msg = self._decode(topic, record, index)
                 if topic == DEPTH_TOPIC:
                     index += 1
                 yield FeedItem(record.log_time, topic, msg)

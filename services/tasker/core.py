@@ -217,7 +217,7 @@ class Executive:
         self.note = ""
         self._out: list[Message] = []
         # perception
-        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None,
+        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "ok_at": -math.inf,
                               "recent": deque(maxlen=self.s.pose_window)} for side in SIDES}
         self.target: str | None = None
         self.last_presented = -math.inf
@@ -374,7 +374,7 @@ class Executive:
             if fresh:
                 tr["ok_at"] = self.now
             elif (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status in OCCLUDED
-                    and tr["seen"] is not None and self.now - tr.get("ok_at", -math.inf) <= s.occlusion_hold_s):
+                    and tr["seen"] is not None and self.now - tr["ok_at"] <= s.occlusion_hold_s):
                 # the tracker still places the hand but the camera cannot see it (the arm is in
                 # the way): it is where it was a moment ago, not gone
                 tr["streak"] += 1

@@ -66,7 +66,7 @@ from shared.world.camera import (
 from shared.world.episodes import CAMERA_TARGET, _slerp, _smooth, handover_point
 from shared.world.hand import BodyDims, HandModel, subject
 from shared.world.poses import HandPose, sample_pose, sample_untaxonomic_pose
-from shared.world.robot import robot_primitives, segment_blocked
+from shared.world.robot import robot_primitives, segment_blocked, segment_distances
 from shared.world.scene import (
     TABLE_HEIGHT,
     HandState,
@@ -233,13 +233,6 @@ def _horizontal(rng, lo: float, hi: float) -> np.ndarray:
     return np.array([0.5 * d * math.cos(a), d * math.sin(a), rng.uniform(-0.3, 0.3) * d])
 
 
-def _segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Distance from ``p`` to each segment a[i]-b[i]."""
-    ab = b - a
-    u = np.clip(((p - a) * ab).sum(axis=1) / np.maximum((ab * ab).sum(axis=1), 1e-12), 0.0, 1.0)
-    return np.linalg.norm(a + u[:, None] * ab - p, axis=1)
-
-
 @dataclass
 class Event:
     t: float
@@ -280,11 +273,13 @@ class ClosedLoopWorld:
         self.block_size: np.ndarray = self.script.pose.block.size.copy()
         self.landed: np.ndarray | None = None
         """Where the robot put the block down (base frame), once it has."""
-        self.landed_q: np.ndarray | None = None
-        """The arm's configuration when it let the block go."""
         self.contacts = 0
         self._in_contact = False
         self._contact_key = None
+        self._scene_count = 0
+        """Counts composed scenes: the key of the per-scene caches (an id() of a freed scene can
+        come back for the next one)."""
+        self._skin_cache = None
         self._flinch_until = -math.inf
         self._flinch_back: tuple[float, np.ndarray] | None = None
         """(earliest time, displacement) of a flinch not yet undone."""
@@ -389,7 +384,6 @@ class ClosedLoopWorld:
             elif self.block_state == "gripper" and not robot.object_attached:
                 self.block_state = "table"
                 self.landed = None if robot.object_position is None else np.asarray(robot.object_position, dtype=float)
-                self.landed_q = self.robot_q.copy()
                 self.events.append(Event(t, "robot released the block", f"at {np.round(self.landed, 3).tolist() if self.landed is not None else '?'}"))
             if self.block_state == "gripper" and self._block_local is not None:
                 self._block_T = T_tcp @ self._block_local
@@ -404,12 +398,13 @@ class ClosedLoopWorld:
                     self._flinch_back = None
                     self.events.append(Event(t, "person offered the block again"))
         self.scene = self._compose(t)
+        self._scene_count += 1
 
     def check_contact(self, t: float, q, width: float) -> bool:
         """Test the gripper at ``q`` (fingers ``width`` apart) against the hand's skin now; a
         new contact is counted and makes the person flinch. True while touching."""
         q = np.asarray(q, dtype=float)
-        key = (id(self.scene), float(width))
+        key = (self._scene_count, float(width))
         if self._contact_key is not None and self._contact_key[0] == key and np.abs(self._contact_key[1] - q).max() < 1e-5:
             return self._in_contact  # neither the hand nor the arm moved since the last test
         self._contact_key = (key, q.copy())
@@ -418,7 +413,7 @@ class ClosedLoopWorld:
         centre = T_tcp[:3, :3] @ GRIPPER_CENTRE + T_tcp[:3, 3]
         if np.linalg.norm(centre - self.scene.hand_position(self.side)) < CONTACT_RANGE_M:
             skin = self._skin()
-            gap = _segment_point_distance(skin.a, skin.b, centre) - skin.r
+            gap = segment_distances(centre, centre, skin.a, skin.b, samples=1) - skin.r
             near = np.flatnonzero(gap < GRIPPER_RADIUS)  # the exact test only where the bounding sphere reaches
             near_s = np.flatnonzero(np.linalg.norm(skin.sphere_c - centre, axis=1) - skin.sphere_r < GRIPPER_RADIUS)
             if len(near) or len(near_s):
@@ -436,10 +431,10 @@ class ClosedLoopWorld:
         return touching
 
     def _skin(self):
-        key = id(self.scene)
-        if getattr(self, "_skin_key", None) != key:
-            self._skin_key, self._skin_cache = key, self.scene.hand_skin(self.side)
-        return self._skin_cache
+        """The hand's skin in the current scene, made once per scene (contacts test it often)."""
+        if self._skin_cache is None or self._skin_cache[0] != self._scene_count:
+            self._skin_cache = (self._scene_count, self.scene.hand_skin(self.side))
+        return self._skin_cache[1]
 
     # -- what the sensors and the truth say -------------------------------------------------------
 

@@ -75,12 +75,13 @@ def segment_blocked(origin: np.ndarray, target: np.ndarray, prims: Primitives, m
     caps_a = np.concatenate([prims.cap_a, prims.box_c])
     caps_b = np.concatenate([prims.cap_b, prims.box_c])
     radii = np.concatenate([prims.cap_r, np.linalg.norm(prims.box_h, axis=1)])
-    return bool(np.any(_segment_distances(origin, end, caps_a, caps_b) < radii + margin))
+    return bool(np.any(segment_distances(origin, end, caps_a, caps_b) < radii + margin))
 
 
-def _segment_distances(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray, samples: int = 24) -> np.ndarray:
+def segment_distances(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray, samples: int = 24) -> np.ndarray:
     """Distance from the segment p0-p1 to each segment a[i]-b[i], by sampling p0-p1 finely and
-    projecting onto each a-b exactly (error at most half a sample step)."""
+    projecting onto each a-b exactly (error at most half a sample step; ``samples=1``: exact
+    distances from the point p0)."""
     t = np.linspace(0.0, 1.0, samples)[:, None]
     pts = p0 + (p1 - p0) * t  # (s, 3)
     ab = b - a  # (n, 3)
