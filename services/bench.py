@@ -48,6 +48,7 @@ from services.classifier.model import GraspModel
 from services.planner.core import Q_DROP, Planner
 from services.robot_sim.core import RobotSim
 from services.tasker.core import Executive, Observation, PlanReply, Seen
+from shared.cpu import one_blas_thread
 from shared.messages import PlanRequest, RobotCommand, TrialRecord
 from shared.panda import tcp_pose
 from shared.settings import Settings
@@ -93,6 +94,7 @@ class Engines:
 
     def __init__(self, settings: Settings):
         self.settings = settings
+        one_blas_thread()  # two workers share two cores: see shared.cpu
         self.model = GraspModel.load(settings.classifier.model) if settings.classifier.model else GraspModel.load()
         self.planner = Planner(settings.planner)
 

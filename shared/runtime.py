@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 from shared import topics
 from shared.bus import Bus
+from shared.cpu import one_blas_thread
 from shared.messages import ServiceStatus
 from shared.settings import Settings, load_settings
 
@@ -104,6 +105,7 @@ def run_service(name: str, settings: Settings, setup: Setup | None = None) -> in
     if name not in topics.SERVICES:
         raise ValueError(f"unknown service {name!r}; expected one of {', '.join(topics.SERVICES)}")
     configure_logging(settings.log_level, name)
+    one_blas_thread()  # six services share the cores: see shared.cpu
     stop = stop_on_signals()
 
     bus = Bus(settings, name)
