@@ -6,6 +6,8 @@ a pose matrix ``T_a_b`` maps coordinates in frame b to frame a.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from shared.messages import Pose
@@ -53,10 +55,24 @@ def pose_matrix(pose: Pose) -> np.ndarray:
     return T
 
 
+def _quat_xyzw_one(m: list[list[float]]) -> tuple[float, float, float, float]:
+    """:func:`quat_xyzw` of one rotation given as nested lists of Python floats: the same
+    operations in the same order, so the same bits, without ~30 numpy calls on one-element
+    arrays (~10x faster; a message carries one pose at a time; tests compare the two)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
+    w = math.sqrt(max(0.0, 1 + (m00 + m11 + m22))) / 2
+    x = math.sqrt(max(0.0, 1 + m00 - m11 - m22)) / 2
+    y = math.sqrt(max(0.0, 1 - m00 + m11 - m22)) / 2
+    z = math.sqrt(max(0.0, 1 - m00 - m11 + m22)) / 2
+    x, y, z = math.copysign(x, m21 - m12), math.copysign(y, m02 - m20), math.copysign(z, m10 - m01)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / n, y / n, z / n, w / n)
+
+
 def matrix_pose(T: np.ndarray) -> Pose:
     """:class:`~shared.messages.Pose` of a 4x4 rigid transform."""
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"expected a finite 4x4 transform, got shape {T.shape}")
-    q = quat_xyzw(T[:3, :3])
-    return Pose(position=tuple(float(v) for v in T[:3, 3]), orientation=tuple(float(v) for v in q))
+    rows = T[:3].tolist()
+    return Pose(position=(rows[0][3], rows[1][3], rows[2][3]), orientation=_quat_xyzw_one([r[:3] for r in rows]))

@@ -62,7 +62,7 @@ class HandCrop:
 
     @property
     def n_valid(self) -> int:
-        return int(len(self.points))
+        return len(self.points)
 
 
 def crop_box(hand_xyz, fx: float, fy: float, cx: float, cy: float, width: int, height: int, radius: float = CROP_RADIUS) -> tuple[int, int, int, int] | None:
@@ -145,8 +145,9 @@ def crop_hand(
     u0, v0, u1, v1 = box
     sub = depth[v0:v1, u0:u1]
     lo, hi = (z - radius) * 1000.0, (z + radius) * 1000.0
-    rows, cols = np.nonzero((sub >= max(lo, 1.0)) & (sub <= hi))
-    zz = sub[rows, cols].astype(np.float32) * np.float32(0.001)
+    valid = (sub >= max(lo, 1.0)) & (sub <= hi)
+    rows, cols = np.divmod(np.flatnonzero(valid), valid.shape[1])  # cheaper than 2-D nonzero
+    zz = sub[valid].astype(np.float32) * np.float32(0.001)  # row-major like rows, cols; cheaper than sub[rows, cols]
     pts = np.empty((len(zz), 3), np.float32)
     pts[:, 0] = (cols + np.float32(u0 - cx)) * np.float32(1.0 / fx) * zz - np.float32(x)
     pts[:, 1] = (rows + np.float32(v0 - cy)) * np.float32(1.0 / fy) * zz - np.float32(y)

@@ -2,10 +2,16 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from services.classifier.core import Classifier
+from services.classifier.arch import INPUT_NAMES
+from services.classifier.core import SIDES, Classifier
+from services.classifier.features import gravity_aligned, network_inputs
 from services.classifier.model import DEFAULT_MODEL, GraspModel
+from shared.body import HAND_JOINTS
 from shared.feed import open_feed
+from shared.geometry import matrix_pose, pose_matrix, quat_xyzw
+from shared.handcrop import crop_hand
 from shared.messages import BodyFrame, DepthFrame, Truth
 
 FEED = DEFAULT_MODEL.parents[1] / "data" / "hold-pinch-side.mcap"
@@ -74,3 +80,45 @@ def test_a_frame_that_contradicts_its_camera_info_is_refused(core, frames):
     small = info.model_copy(update={"width": 320})
     with pytest.raises(ValueError, match="camera info says 320x576"):
         core.classify(seq[0][DepthFrame], seq[0][BodyFrame], small)
+
+
+def test_the_network_ignores_the_order_of_neighbours(core, frames):
+    """The sampler gives each centroid's neighbours in index order, not np.argpartition's (the
+    order the model was trained with): the network max-pools over them, so its logits must not
+    change when each row of neighbours is shuffled (bit for bit where this was written; to
+    rounding here, as another CPU's kernels may vectorise a row's tail differently)."""
+    info, seq = frames
+    R = pose_matrix(info.base_from_camera)[:3, :3]
+    rng = np.random.default_rng(0)
+    for f in seq[::3]:
+        crops = []
+        for side in SIDES:
+            hand = f[BodyFrame].bodies[0].positions[HAND_JOINTS[side][1]].astype(np.float64)
+            c = crop_hand(f[DepthFrame].depth, info.fx, info.fy, info.cx, info.cy, hand, rng=rng)
+            crops.append(gravity_aligned(c.sample, R))
+        inputs = network_inputs(np.stack(crops))
+        shuffled = [rng.permuted(a, axis=-1) if name.startswith("neighbours") else a for name, a in zip(INPUT_NAMES, inputs)]
+        assert any(not np.array_equal(a, b) for a, b in zip(inputs, shuffled))
+        np.testing.assert_allclose(core.model.logits(shuffled), core.model.logits(inputs), rtol=0, atol=1e-5)
+
+
+def test_published_poses_are_quat_xyzw():
+    """matrix_pose (the hand and grasp poses of every estimate) converts its one matrix on Python
+    floats: it must give the batched quat_xyzw's quaternion, half turns and near-identity
+    included (the same bits where this was written; to 1e-15 here, as numpy's norm may sum in
+    another order on another CPU)."""
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(300, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R = np.concatenate([
+        Rotation.random(2000, random_state=0).as_matrix(),
+        Rotation.from_rotvec(axes * np.pi).as_matrix(),
+        Rotation.from_rotvec(axes * 1e-7).as_matrix(),
+        [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])],
+    ])
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, rng.normal(size=(len(R), 3))
+    for Ti, qi in zip(T, quat_xyzw(R)):
+        pose = matrix_pose(Ti)
+        np.testing.assert_allclose(pose.orientation, qi, rtol=0, atol=1e-15)
+        assert pose.position == tuple(Ti[:3, 3].tolist())

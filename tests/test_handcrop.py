@@ -41,6 +41,18 @@ def test_crop_is_centred_and_respects_the_radius():
     assert inside.sum() == c.n_valid
 
 
+def test_points_come_in_row_major_pixel_order():
+    """The resample picks points by index, so their order is part of what a seed reproduces
+    (the dataset's crops and the service's must be the same ones): row by row, left to right."""
+    depth, h = _frame()
+    c = crop_hand(depth, INTR.fx, INTR.fy, INTR.cx, INTR.cy, h, rng=np.random.default_rng(0))
+    p = c.points.astype(np.float64) + h
+    u = np.rint(p[:, 0] / p[:, 2] * INTR.fx + INTR.cx).astype(int)
+    v = np.rint(p[:, 1] / p[:, 2] * INTR.fy + INTR.cy).astype(int)
+    assert len(p) > 1000 and np.all(np.diff(v * depth.shape[1] + u) > 0)
+    assert np.array_equal(depth[v, u], np.rint(p[:, 2] * 1000).astype(np.uint16))
+
+
 def test_resample_is_deterministic_and_repeats_when_short():
     pts = np.arange(30, dtype=np.float32).reshape(10, 3)
     a = resample(pts, 25, np.random.default_rng(1))
