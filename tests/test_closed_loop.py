@@ -47,13 +47,34 @@ def cl_finger_half() -> float:
     return float(FINGER_HALF[1])
 
 
-def test_gripper_bounding_sphere_holds_every_gripper_shape():
-    from shared.panda import _gripper_poses
+def test_the_contact_prefilter_keeps_every_touch_of_the_exact_test():
+    """check_contact gives gripper_min_distance only the skin that the bounding sphere of one
+    of its gripper shapes reaches (cl.gripper_reach): around the hand, the verdict is the
+    exact test's over the whole skin."""
+    from shared.panda import _gripper_poses, gripper_min_distance
 
-    for width in (0.0, 0.04, GRIPPER_WIDTH_MAX):
-        for shape, T in _gripper_poses(np.eye(4), width):
-            c = T[:3, :3] @ shape.center + T[:3, 3]
-            assert np.linalg.norm(c - cl.GRIPPER_CENTRE) + shape.radius <= cl.GRIPPER_RADIUS
+    c0, slide, radii = cl._gripper_spheres()
+    for width in (0.0, 0.04, GRIPPER_WIDTH_MAX):  # gripper_min_distance's own bounding spheres
+        for (shape, T), c, r in zip(_gripper_poses(np.eye(4), width), c0 + width * slide, radii, strict=True):
+            assert np.allclose(T[:3, :3] @ shape.center + T[:3, 3], c) and r == shape.radius
+            assert np.linalg.norm(c - cl.GRIPPER_CENTRE) + r <= 0.16  # within CONTACT_RANGE_M of a palm, with room
+    w = ClosedLoopWorld("attentive", 0, 0)
+    w.update(w.presenting_since() + 1.0, state())
+    skin, palm = w.scene.hand_skin("right"), w.scene.hand_position("right")
+    rng = np.random.default_rng(0)
+    touches = 0
+    for _ in range(200):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = np.linalg.qr(rng.normal(size=(3, 3)))[0], palm + rng.normal(0.0, 0.07, 3)
+        T[:3, 0] *= np.linalg.det(T[:3, :3])  # a rotation
+        width = float(rng.uniform(0.0, GRIPPER_WIDTH_MAX))
+        exact = gripper_min_distance(T, width, skin.capsule_list(), skin.sphere_list()) <= 0.0
+        near, near_s = cl.gripper_reach(T, width, skin)
+        capsules = [(skin.a[i], skin.b[i], float(skin.r[i])) for i in near]
+        spheres = [(skin.sphere_c[i], float(skin.sphere_r[i])) for i in near_s]
+        assert exact == (bool(capsules or spheres) and gripper_min_distance(T, width, capsules, spheres) <= 0.0)
+        touches += exact
+    assert 20 < touches < 180  # both verdicts come up
 
 
 def test_attentive_persons_cycle_the_five_grasps_and_hold_still():
@@ -181,6 +202,36 @@ def test_depth_frames_cover_only_the_hands_and_the_classifier_reads_them():
             right += est.status == "ok" and est.label == w.script.label
             total += 1
     assert right / total >= 0.8
+
+
+def test_the_world_renders_the_same_with_its_memos():
+    """The world keeps a DepthMemo over its frames and remembers the arm's drawing and TCP
+    while it stands still: a world without the depth memo, driven alike (the arm reaching in
+    onto the hand, stopping, closing its fingers; the hand swaying and flinching), gives the
+    same frames, and the arm's drawing is the one for its latest state."""
+    a, b = ClosedLoopWorld("freeform", 2, 3), ClosedLoopWorld("freeform", 2, 3)
+    b._depth_memo = None
+    t0 = a.presenting_since() + 0.5
+    for w in (a, b):
+        w.update(t0, state())
+    target = np.eye(4)
+    target[:3, :3], target[:3, 3] = DOWN, a.scene.hand_position("right") + np.array([0.0, 0.0, 0.01])
+    q_near = ik_at(target)
+    for k in range(24):
+        t = t0 + 0.2 * k
+        s = min(k, 10) / 10.0
+        q = (1 - s) * Q_HOME + s * q_near  # in, then still
+        width = GRIPPER_WIDTH_MAX if k < 16 else 0.02
+        for w in (a, b):
+            w.update(t, state(q=q, width=width))
+            w.check_contact(t + 0.05, q, width)
+        assert np.array_equal(a._robot_prims.cap_a, robot_primitives(q, width).cap_a)
+        assert np.array_equal(a._robot_prims.box_c, robot_primitives(q, width).box_c)
+        assert np.array_equal(a._tcp(q), tcp_pose(q))
+        ba, bb = a.track(k), b.track(k)
+        assert np.array_equal(ba.bodies[0].confidence, bb.bodies[0].confidence)
+        assert np.array_equal(a.depth(k, k, ba).depth, b.depth(k, k, bb).depth)
+    assert a.contacts == b.contacts == 1 and [e.what for e in a.events] == [e.what for e in b.events]
 
 
 def test_the_world_is_deterministic():

@@ -3,11 +3,22 @@
 import numpy as np
 import pytest
 
-from shared.taxonomy import GRASP_CLASSES
 from shared.handcrop import crop_hand
-from shared.world.camera import NFOV_UNBINNED, WFOV_2X2BINNED, Primitives, depth_mode, render_depth, sensor_noise, sensor_noise_for_crop
+from shared.taxonomy import GRASP_CLASSES
+from shared.world import camera, scene
+from shared.world.camera import (
+    NFOV_UNBINNED,
+    WFOV_2X2BINNED,
+    DepthMemo,
+    Primitives,
+    depth_mode,
+    render_depth,
+    render_depths,
+    sensor_noise,
+    sensor_noise_for_crop,
+)
 from shared.world.hand import subject
-from shared.world.scene import TABLE_HEIGHT, random_scene
+from shared.world.scene import TABLE_HEIGHT, compose, random_scene
 
 
 def _plane(z: float) -> Primitives:
@@ -29,7 +40,7 @@ def test_ray_casting_is_exact():
     intr = NFOV_UNBINNED.intrinsics()
     sphere = Primitives(cap_a=np.array([[0.0, 0.0, 1.0]]), cap_b=np.array([[0.0, 0.0, 1.0]]), cap_r=np.array([0.1]))
     z = render_depth(sphere, intr)
-    v, u = int(round(intr.cy)), int(round(intr.cx))
+    v, u = round(intr.cy), round(intr.cx)
     assert abs(z[v, u] - 0.9) < 1e-4
     # silhouette radius: the sphere's image is a disc of radius f * r / sqrt(d^2 - r^2)
     hit = np.count_nonzero(z[v] > 0)
@@ -85,7 +96,7 @@ def test_invalid_and_flying_pixels_at_discontinuities():
     scene = Primitives.concat([fg, _plane(1.6)])
     ideal = render_depth(scene, intr)
     mm = sensor_noise(ideal, intr, NFOV_UNBINNED, rng).astype(int)
-    edge_u = int(round(intr.cx + intr.fx * 0.1 / 0.79))  # right silhouette of the front box
+    edge_u = round(intr.cx + intr.fx * 0.1 / 0.79)  # right silhouette of the front box
     band = mm[200:380, edge_u - 1 : edge_u + 2]
     interior = mm[250:330, 300:340]
     assert (band == 0).mean() > 0.3  # many mixed pixels invalidated
@@ -183,3 +194,116 @@ def test_coarse_background_leaves_the_near_field_exact():
     fast = render_depth(sc.camera_prims(), i, roi, coarse_beyond=cb)
     near = ((exact > 0) & (exact <= cb)) | ((fast > 0) & (fast <= cb))
     assert near.any() and np.array_equal(exact[near], fast[near])
+
+
+def _random_rotations(rng, n: int) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    q *= np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+    q[np.linalg.det(q) < 0, :, 0] *= -1.0
+    return q
+
+
+def _clutter(rng, n: int = 12) -> Primitives:
+    """Capsules, ellipsoids and boxes all around the camera, some within centimetres of it
+    (where their image bounds span the whole image), some behind it."""
+    c = rng.uniform([-0.6, -0.6, -0.3], [0.6, 0.6, 1.5], (n, 3))
+    return Primitives(c, c + rng.normal(0.0, 0.15, (n, 3)), rng.uniform(0.01, 0.08, n),
+                      c[:4] * 1.3, _random_rotations(rng, 4), rng.uniform(0.02, 0.2, (4, 3)),
+                      c[4:8] * 0.7, _random_rotations(rng, 4), rng.uniform(0.01, 0.3, (4, 3)))  # fmt: skip
+
+
+def test_shapes_out_of_a_crops_view_are_skipped_and_change_no_pixel():
+    """render_depth casts only the shapes that can meet a crop's rays: the images are those
+    of casting every shape, also with shapes right beside the crop and near the camera."""
+    intr = WFOV_2X2BINNED.intrinsics()
+    rng = np.random.default_rng(11)
+    rx_all, ry_all = camera._ray_table(intr)
+    skipped = 0
+    for _ in range(30):
+        p = _clutter(rng)
+        u0, v0 = rng.integers(0, 440, 2)
+        roi = (int(u0), int(v0), int(u0 + rng.integers(2, 70)), int(v0 + rng.integers(2, 70)))
+        us, vs = np.arange(roi[0], roi[2], dtype=float), np.arange(roi[1], roi[3], dtype=float)
+        rx, ry = rx_all[roi[0]:roi[2]], ry_all[roi[1]:roi[3]]
+        every = camera._cast(p, camera._bounds(p, intr), us, vs, rx, ry)
+        every = np.where(every == np.inf, 0.0, every).astype(np.float32)
+        assert np.array_equal(render_depth(p, intr, roi), every)
+        skipped += int((~camera._in_view(p, camera._box_corners(p.box_c, p.box_R, p.box_h), rx, ry)).sum())
+    assert skipped > 100
+
+
+def test_boxes_beyond_a_depth_in_view_are_decided_as_by_their_exact_minimum():
+    """The cheap bounds of _boxes_beyond_in_view decide as the exact in-view minimum does,
+    also for depths a hair either side of that minimum."""
+    intr = WFOV_2X2BINNED.intrinsics()
+    rng = np.random.default_rng(12)
+    rx_all, ry_all = camera._ray_table(intr)
+    for _ in range(40):
+        p = _clutter(rng).select(caps=np.zeros(12, bool), ells=np.zeros(4, bool))
+        big = Primitives(box_c=np.array([[0.0, 0.9, 1.0], [0.0, 0.0, 3.0]]), box_R=_random_rotations(rng, 2),
+                         box_h=np.array([[6.0, 6.0, 0.01], [0.01, 4.0, 1.5]]))  # a floor and a wall
+        p = Primitives.concat([p, big])
+        u0, v0 = rng.integers(0, 440, 2)
+        u1, v1 = u0 + rng.integers(2, 70), v0 + rng.integers(2, 70)
+        rays = np.array([[rx_all[u0], ry_all[v0], 1.0], [rx_all[u1], ry_all[v0], 1.0], [rx_all[u1], ry_all[v1], 1.0], [rx_all[u0], ry_all[v1], 1.0]])
+        corners = camera._box_corners(p.box_c, p.box_R, p.box_h)
+        exact = camera._boxes_min_depth_in_view(corners, p, rays)
+        depths = [*rng.uniform(-0.5, 3.0, 5), *(m + d for m in exact[np.isfinite(exact)] for d in (-1e-3, -1e-8, 1e-8, 1e-3))]
+        for depth in depths:
+            assert np.array_equal(camera._boxes_beyond_in_view(corners, p, rays, depth), exact > depth)
+
+
+def test_a_depth_memo_renders_the_same_images_frame_after_frame():
+    """render_depths with a DepthMemo kept over a sequence of frames gives the images
+    render_depth gives each crop alone, while some shapes move and the rest stay put, crops
+    jitter and jump, a shape comes and goes, and the coarse grid's alignment changes."""
+    sc = random_scene(np.random.default_rng(13), subject(0, 4), "pinch-side", "right", WFOV_2X2BINNED)
+    i = sc.intrinsics
+    still = sc.camera_prims()
+    arm = still.select(caps=np.r_[24:48], ells=np.zeros(3, bool), boxes=[0])  # the posed arm and its block
+    hc = sc.joints_camera()[0][[8, 15]]  # both hands
+    memo = DepthMemo()
+    rng = np.random.default_rng(14)
+    for k in range(30):
+        T = np.eye(4)
+        T[:3, 3] = 0.002 * np.sin(k) * np.array([1.0, 0.5, 0.0])
+        moving = arm.transformed(T)
+        parts = [still, moving] if k % 7 else [still]  # moving parts come and go: the counts change
+        if 12 <= k < 16:
+            parts = [still]  # several frames with nothing moving
+        p = Primitives.concat(parts)
+        regions = []
+        for c in hc:
+            u, v = i.cx + i.fx * c[0] / c[2], i.cy + i.fy * c[1] / c[2]
+            u, v = int(u) + int(rng.integers(-3, 4)) + (25 if k == 20 else 0), int(v) + int(rng.integers(-3, 4))
+            regions.append(((max(u - 30, 0), max(v - 30, 0), min(u + 31, i.width), min(v + 31, i.height)), float(c[2]) + 0.2))
+        got = render_depths(p, i, regions, memo)
+        for (roi, cb), z in zip(regions, got):
+            assert np.array_equal(z, render_depth(p, i, roi, cb))
+    assert memo._cache  # the memo was used
+
+
+def test_composed_scenes_have_their_own_arrays_and_match_a_fresh_composition():
+    """compose memoizes the parts that depend only on the person (and an arm at rest): each
+    scene still gets its own arrays, equal to those composed from an empty memo, and a
+    hand's skin (from the hand model's memo of postures) is the one the model computes."""
+    sc = random_scene(np.random.default_rng(3), subject(0, 1), "lifting", "right")
+    st = sc.hands["right"]
+
+    def again():
+        return compose(sc.subject, sc.hand_model, sc.person, {"right": st}, sc.T_base_camera, sc.mode)
+
+    a = again()
+    keep = [getattr(a.prims, f).copy() for f in camera._FIELDS] + [a.joints.copy(), a.joint_R.copy()]
+    for arr in [getattr(a.prims, f) for f in camera._FIELDS] + [a.joints, a.joint_R]:
+        arr[...] = 0.0  # a scene's arrays are its own to change
+    b = again()
+    scene._body.cache_clear()
+    scene._rest_arm.cache_clear()
+    c = again()
+    for x, y, z in zip(keep, [getattr(b.prims, f) for f in camera._FIELDS] + [b.joints, b.joint_R],
+                       [getattr(c.prims, f) for f in camera._FIELDS] + [c.joints, c.joint_R]):
+        assert np.array_equal(x, y) and np.array_equal(x, z)
+    skin = sc.hand_skin("right")
+    ref = sc.hand_model.skin(st.pose.angles, "right").transformed(st.T_base_wrist)
+    assert all(np.array_equal(getattr(skin, f), getattr(ref, f)) for f in ("a", "b", "r", "sphere_c", "sphere_r"))

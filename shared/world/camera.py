@@ -21,6 +21,14 @@ their depth next to a foreground silhouette matters (flying pixels), where a 4-p
 accurate enough. Everything that can reach the crop is cast at full resolution. For boxes,
 "entirely behind" is judged on the part inside the region's view (the floor and the wall are
 metres across and reach near the camera somewhere, but rarely inside a hand crop's view).
+Primitives wholly outside the region's view are not cast at all (their image bounds can still
+span it: the robot's links pass beside the camera).
+
+A sequence of frames of one camera (a closed-loop trial) renders its crops with
+:func:`render_depths` and a :class:`DepthMemo`: the primitives that did not move since the
+last frame (the body, the table, the idle arm, the robot while it waits) are read from depths
+cast once over a window around the crop, and only the moving ones are cast. The images are
+the same bits either way.
 
 Noise (``sensor_noise``), after the Azure Kinect DK hardware specification and the ToF
 literature (e.g. Tolgyessy et al., "Evaluation of the Azure Kinect and its comparison to Kinect
@@ -37,8 +45,9 @@ Frames: the camera's optical frame, x right, y down, z forward.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache, lru_cache
 
 import numpy as np
 
@@ -57,14 +66,14 @@ class DepthMode:
     max_range: float
     """Farthest valid depth (m) of the operating range."""
 
-    def intrinsics(self) -> "Intrinsics":
+    def intrinsics(self) -> Intrinsics:
         """Ideal pinhole intrinsics from the nominal field of view, principal point centred
         (computed once per mode; both are immutable)."""
         return _mode_intrinsics(self)
 
 
-@lru_cache(maxsize=None)
-def _mode_intrinsics(mode: DepthMode) -> "Intrinsics":
+@cache
+def _mode_intrinsics(mode: DepthMode) -> Intrinsics:
     fx = 0.5 * mode.width / np.tan(np.deg2rad(0.5 * mode.hfov_deg))
     fy = 0.5 * mode.height / np.tan(np.deg2rad(0.5 * mode.vfov_deg))
     return Intrinsics(float(fx), float(fy), 0.5 * (mode.width - 1), 0.5 * (mode.height - 1), mode.width, mode.height)
@@ -108,7 +117,7 @@ class Primitives:
     box_R: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     box_h: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
-    def transformed(self, T: np.ndarray) -> "Primitives":
+    def transformed(self, T: np.ndarray) -> Primitives:
         """The same shapes in another frame: ``T`` maps this frame's points there."""
         R, t = T[:3, :3], T[:3, 3]
         return Primitives(
@@ -117,7 +126,7 @@ class Primitives:
             self.box_c @ R.T + t, R @ self.box_R, self.box_h,
         )  # fmt: skip
 
-    def select(self, caps=None, ells=None, boxes=None) -> "Primitives":
+    def select(self, caps=None, ells=None, boxes=None) -> Primitives:
         """A subset by boolean masks or index arrays (None keeps a kind whole)."""
         c = slice(None) if caps is None else caps
         e = slice(None) if ells is None else ells
@@ -125,7 +134,7 @@ class Primitives:
         return Primitives(self.cap_a[c], self.cap_b[c], self.cap_r[c], self.ell_c[e], self.ell_R[e], self.ell_r[e], self.box_c[b], self.box_R[b], self.box_h[b])
 
     @staticmethod
-    def concat(parts: list["Primitives"]) -> "Primitives":
+    def concat(parts: list[Primitives]) -> Primitives:
         return Primitives(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
 
     def __len__(self) -> int:
@@ -180,7 +189,7 @@ def _ellipsoid_bounds(c: np.ndarray, R: np.ndarray, radii: np.ndarray, intr: Int
 
 
 _BOX_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-_BOX_EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1])
+_BOX_EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8) if (i ^ j).bit_count() == 1])
 
 
 def _box_corners(c: np.ndarray, R: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -245,14 +254,10 @@ def _boxes_min_depth_in_view(corners: np.ndarray, p: Primitives, rays: np.ndarra
     n = len(corners)
     if n == 0:
         return np.zeros(0)
-    (rx0, ry0, _), _, (rx1, ry1, _), _ = rays
-    # inward normals of the four faces (x >= rx0 z, y >= ry0 z, x <= rx1 z, y <= ry1 z)
-    normals = np.array([[1.0, 0.0, -rx0], [0.0, 1.0, -ry0], [-1.0, 0.0, rx1], [0.0, -1.0, ry1]])
+    normals = _pyramid_normals(rays)
     tol = 1e-9
-    best = np.full(n, np.inf)
     side = corners @ normals.T  # (n, 8, 4) signed distance to each face plane
-    inside = (side >= -tol).all(axis=2)
-    best = np.minimum(best, np.where(inside, corners[..., 2], np.inf).min(axis=1))
+    best = np.minimum(_corners_inside(corners, side), _corner_rays_entry(p, rays))
     P, Q = side[:, _BOX_EDGES[:, 0]], side[:, _BOX_EDGES[:, 1]]  # (n, 12, 4)
     with np.errstate(divide="ignore", invalid="ignore"):
         s = P / (P - Q)  # where each edge crosses each face plane
@@ -262,8 +267,26 @@ def _boxes_min_depth_in_view(corners: np.ndarray, p: Primitives, rays: np.ndarra
     ok = cross & (sd >= -tol).all(axis=3)
     Pz, Qz = corners[:, _BOX_EDGES[:, 0], 2], corners[:, _BOX_EDGES[:, 1], 2]
     z = (1 - s) * Pz[..., None] + s * Qz[..., None]
-    best = np.minimum(best, np.where(ok, z, np.inf).reshape(n, -1).min(axis=1))
-    # corner rays entering the box (slab test in each box frame); the camera inside a box: 0
+    return np.minimum(best, np.where(ok, z, np.inf).reshape(n, -1).min(axis=1))
+
+
+def _pyramid_normals(rays: np.ndarray) -> np.ndarray:
+    """Inward normals (4, 3) of the faces of the pyramid spanned by the corner ``rays``
+    (x >= rx0 z, y >= ry0 z, x <= rx1 z, y <= ry1 z)."""
+    (rx0, ry0, _), _, (rx1, ry1, _), _ = rays
+    return np.array([[1.0, 0.0, -rx0], [0.0, 1.0, -ry0], [-1.0, 0.0, rx1], [0.0, -1.0, ry1]])
+
+
+def _corners_inside(corners: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """(n,) the smallest z of the box corners inside the pyramid (``side``: their signed
+    distances to its faces), inf where none is."""
+    inside = (side >= -1e-9).all(axis=2)
+    return np.where(inside, corners[..., 2], np.inf).min(axis=1)
+
+
+def _corner_rays_entry(p: Primitives, rays: np.ndarray) -> np.ndarray:
+    """(n,) the smallest z at which a corner ray enters each box (slab test in each box
+    frame), inf where none does; 0 for the camera inside a box."""
     o = -np.einsum("nji,nj->ni", p.box_R, p.box_c)  # camera in the box frames, (n, 3)
     dl = np.einsum("nji,kj->nki", p.box_R, rays)  # (n, 4, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -272,8 +295,36 @@ def _boxes_min_depth_in_view(corners: np.ndarray, p: Primitives, rays: np.ndarra
     tmin = np.nanmax(np.minimum(t1, t2), axis=2)
     tmax = np.nanmin(np.maximum(t1, t2), axis=2)
     hit = (tmax >= tmin) & (tmax > 0)
-    best = np.minimum(best, np.where(hit, np.maximum(tmin, 0.0) * rays[None, :, 2], np.inf).min(axis=1))
-    return best
+    return np.where(hit, np.maximum(tmin, 0.0) * rays[None, :, 2], np.inf).min(axis=1)
+
+
+def _boxes_beyond_in_view(corners: np.ndarray, p: Primitives, rays: np.ndarray, depth: float) -> np.ndarray:
+    """(n,) whether each box's part in the pyramid spanned by ``rays`` (as for
+    :func:`_boxes_min_depth_in_view`) lies wholly beyond ``depth``: that smallest z > depth.
+
+    Why not just that function: a crop tests the floor, the wall, the table and the block
+    every frame, and cheap bounds decide nearly all of them, so the edge crossings (most of
+    the exact minimum's numpy passes) are computed only for the rest. Upper bounds are the
+    other two kinds of candidates (corners in the pyramid, then corner rays entering the
+    box), each a term of the exact minimum. The lower bound: the box lies in each of its six
+    face half-spaces a.x <= b, and the smallest z of the pyramid inside one is 0 when it holds
+    the camera (b >= 0), else b / min_k(a.r_k) over the corner rays r_k (which have z = 1), or
+    none (inf) when no ray heads into it; it decides only with a margin past the exact
+    function's tolerances."""
+    axes = np.swapaxes(p.box_R, 1, 2)  # (n, 3, 3): each box axis as a row
+    a = np.concatenate([axes, -axes], axis=1)  # (n, 6, 3) outward face normals
+    b = np.einsum("nkj,nj->nk", a, p.box_c) + np.concatenate([p.box_h, p.box_h], axis=1)
+    toward = (a @ rays.T).min(axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lower = np.where(b >= 0, 0.0, np.where(toward < 0, b / toward, np.inf)).max(axis=1)
+    beyond = lower > depth + 1e-6
+    open_ = np.flatnonzero(~beyond & (_corners_inside(corners, corners @ _pyramid_normals(rays).T) > depth))
+    if len(open_):  # then the corner rays, then (rarely) all candidates
+        sub = p.select(boxes=open_)
+        open_ = open_[_corner_rays_entry(sub, rays) > depth]
+        if len(open_):
+            beyond[open_] = _boxes_min_depth_in_view(corners[open_], p.select(boxes=open_), rays) > depth
+    return beyond
 
 
 # --------------------------------------------------------------------------------------------
@@ -477,41 +528,167 @@ def _split(p: Primitives, bounds, keep: np.ndarray):
     return p.select(keep[:nc], keep[nc : nc + ne], keep[nc + ne :]), tuple(b[keep] for b in bounds)
 
 
+def _in_view(p: Primitives, corners: np.ndarray, rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+    """Whether each primitive (order: capsules, ellipsoids, boxes) can meet a ray of the grid
+    with slopes ``rx`` x ``ry`` (increasing): False when it lies wholly outside one of the four
+    planes through the camera that bound the grid's rays (its support along the plane's inward
+    normal is negative), so it cannot change a pixel.
+
+    Why: image bounds are boxes around a primitive's image, and for a shape near the camera
+    (the robot's upper links pass beside it) they can span every crop while the shape is out
+    of the crop's view; such a capsule cost more ray tests than the hand itself."""
+    normals = np.array([[1.0, 0.0, -rx[0]], [0.0, 1.0, -ry[0]], [-1.0, 0.0, rx[-1]], [0.0, -1.0, ry[-1]]])
+    size = np.sqrt(np.sum(normals * normals, axis=1))
+    caps = np.maximum(p.cap_a @ normals.T, p.cap_b @ normals.T) + p.cap_r[:, None] * size
+    axes = np.einsum("kj,nji->nki", normals, p.ell_R) * p.ell_r[:, None, :]  # (n, 4, 3): radii along each normal
+    ells = p.ell_c @ normals.T + np.sqrt(np.sum(axes * axes, axis=2))
+    boxes = (corners @ normals.T).max(axis=1) if len(corners) else np.zeros((0, 4))
+    support = np.concatenate([caps, ells, boxes])
+    return (support >= -_VIEW_MARGIN * size).all(axis=1)
+
+
+_VIEW_MARGIN = 1e-6
+"""A primitive is out of view only when farther than this (m) outside a bounding plane: it
+absorbs rounding, so culling never drops a shape that a ray could hit."""
+
+
 def render_depth(prims: Primitives, intr: Intrinsics, roi=None, coarse_beyond: float | None = None) -> np.ndarray:
     """Ideal z-buffer depth (metres, float32, 0 where no surface) of ``prims`` (camera frame)
     over ``roi`` = (u0, v0, u1, v1) or the full image. With ``coarse_beyond``, primitives
     whose part in view of the roi lies entirely beyond that depth are cast on a 4x-subsampled
-    grid (see the module docstring)."""
+    grid (see the module docstring). Primitives out of the roi's view (:func:`_in_view`) are
+    not cast."""
+    return render_depths(prims, intr, [(roi, coarse_beyond)])[0]
+
+
+def render_depths(prims: Primitives, intr: Intrinsics, regions, memo: DepthMemo | None = None) -> list[np.ndarray]:
+    """:func:`render_depth` of one set of primitives over each ``(roi, coarse_beyond)`` of
+    ``regions`` (a frame's hand crops): what does not depend on the region (box corners,
+    image bounds, smallest depths) is computed once. ``memo``: a :class:`DepthMemo` kept from
+    frame to frame of one camera; the same images, faster when most primitives stay put."""
+    corners = _box_corners(prims.box_c, prims.box_R, prims.box_h)
+    bounds = _bounds(prims, intr, corners)
+    zmin = _min_depth(prims)
+    fixed = memo.fixed(prims) if memo is not None else None
+    return [_render_region(prims, intr, corners, bounds, zmin, roi, cb, memo, fixed) for roi, cb in regions]
+
+
+def _render_region(p: Primitives, intr: Intrinsics, corners, bounds, zmin, roi, coarse_beyond, memo, fixed) -> np.ndarray:
     u0, v0, u1, v1 = _check_roi(roi, intr)
     us = np.arange(u0, u1, dtype=float)
     vs = np.arange(v0, v1, dtype=float)
     rx_all, ry_all = _ray_table(intr)
     rx, ry = rx_all[u0:u1], ry_all[v0:v1]
-    corners = _box_corners(prims.box_c, prims.box_R, prims.box_h)
-    bounds = _bounds(prims, intr, corners)
     if coarse_beyond is None:
-        z = _cast(prims, bounds, us, vs, rx, ry)
+        near = _in_view(p, corners, rx, ry)
+        far = None
     else:
-        zmin = _min_depth(prims)
-        nb = len(prims.box_h)
-        if nb:
-            rays = np.array([[rx[0], ry[0], 1.0], [rx[-1], ry[0], 1.0], [rx[-1], ry[-1], 1.0], [rx[0], ry[-1], 1.0]])
-            if len(us) > 1 and len(vs) > 1:
-                zmin[-nb:] = np.maximum(zmin[-nb:], _boxes_min_depth_in_view(corners, prims, rays))
+        s = 4
+        cu = us[::s] + 0.5 * (s - 1)
+        cv = vs[::s] + 0.5 * (s - 1)
+        crx, cry = (cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy
+        # one view test for both grids: the coarse one's last rays can lie past the roi's
+        seen = _in_view(p, corners, np.array([rx[0], max(rx[-1], crx[-1])]), np.array([ry[0], max(ry[-1], cry[-1])]))
+        nb = len(p.box_h)
+        boxes = np.flatnonzero(seen[-nb:] & (zmin[-nb:] <= coarse_beyond)) if nb else np.zeros(0, int)
         far = zmin > coarse_beyond
-        near_p, near_b = _split(prims, bounds, ~far)
-        z = _cast(near_p, near_b, us, vs, rx, ry)
-        if far.any():
-            far_p, far_b = _split(prims, bounds, far)
-            s = 4
-            cu = us[::s] + 0.5 * (s - 1)
-            cv = vs[::s] + 0.5 * (s - 1)
-            zc = _cast(far_p, far_b, cu, cv, (cu - intr.cx) / intr.fx, (cv - intr.cy) / intr.fy)
-            zc = np.repeat(np.repeat(zc, s, axis=0), s, axis=1)[: len(vs), : len(us)]
-            np.minimum(z, zc, out=z)
+        if len(boxes) and len(us) > 1 and len(vs) > 1:  # only these can change side
+            rays = np.array([[rx[0], ry[0], 1.0], [rx[-1], ry[0], 1.0], [rx[-1], ry[-1], 1.0], [rx[0], ry[-1], 1.0]])
+            far[len(zmin) - nb + boxes] = _boxes_beyond_in_view(corners[boxes], p.select(boxes=boxes), rays, coarse_beyond)
+        near = ~far & seen
+        far &= seen
+    still = fixed if fixed is not None else np.zeros(len(p), bool)
+    z = _cast_where(p, bounds, near & ~still, us, vs, rx, ry)
+    if (near & still).any():
+        np.minimum(z, memo.cast(p, bounds, near & still, intr, (u0, v0, u1, v1)), out=z)
+    if far is not None and far.any():
+        zc = _cast_where(p, bounds, far & ~still, cu, cv, crx, cry)
+        if (far & still).any():
+            lattice = memo.cast(p, bounds, far & still, intr, (u0, v0, u0 + s * len(cu), v0 + s * len(cv)), half=True)
+            np.minimum(zc, lattice[1::s, 1::s], out=zc)  # the samples at u0 + 1.5 + 4 k
+        zc = np.repeat(np.repeat(zc, s, axis=0), s, axis=1)[: len(vs), : len(us)]
+        np.minimum(z, zc, out=z)
     out = z.astype(np.float32)
     out[z == np.inf] = 0.0
     return out
+
+
+def _cast_where(p: Primitives, bounds, keep: np.ndarray, us: np.ndarray, vs: np.ndarray, rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+    """:func:`_cast` of the primitives where ``keep`` (no hit anywhere when none is)."""
+    if not keep.any():
+        return np.full((len(vs), len(us)), np.inf)
+    return _cast(*_split(p, bounds, keep), us, vs, rx, ry)
+
+
+class DepthMemo:
+    """What :func:`render_depths` keeps from frame to frame of one camera whose scene mostly
+    stays put (a closed-loop trial: the person's body, the table, the idle arm, the robot
+    while it waits): which primitives changed in which frame (bit for bit, against the frame
+    before), and for a few sets of unchanged primitives their depth over a window around the
+    crop they were cast for, at full resolution.
+
+    Why it gives the same images: a primitive's depth at a pixel depends only on that pixel's
+    ray and the primitive (the caster's pixel ranges are absolute, its arithmetic per pixel),
+    not on the region cast nor on the other primitives, and the nearest of several is their
+    minimum. So a crop inside a window whose set has not changed since it was cast reads the
+    set's depths from it and casts only the rest: the crop of a still hand costs little. The
+    coarse grid's samples lie on a lattice half a pixel off the pixel centres, so its sets are
+    kept on that lattice, at full resolution too (which holds the samples of any crop)."""
+
+    def __init__(self, margin: int = 8, windows: int = 8):
+        self.margin = margin
+        """Pixels a window reaches beyond the crop it is cast for (crops jitter with the tracker)."""
+        self.windows = windows
+        """Windows kept (the least recently used goes)."""
+        self._prev: Primitives | None = None
+        self._frame = 0
+        self._changed = np.zeros(0, int)
+        """Per primitive (capsules, ellipsoids, boxes), the frame it last changed in."""
+        self._cache: OrderedDict[tuple[bytes, bool, tuple[int, int, int, int]], tuple[int, np.ndarray]] = OrderedDict()
+        """(set, lattice, window) -> (frame cast in, depths), least recently used first."""
+
+    def fixed(self, p: Primitives) -> np.ndarray:
+        """Start a frame of primitives ``p``: which of them are the same as in the last frame."""
+        self._frame += 1
+        prev, self._prev = self._prev, Primitives(*(getattr(p, f).copy() for f in _FIELDS))  # the caller may reuse its arrays
+        if prev is None or (len(prev.cap_r), len(prev.ell_r), len(prev.box_h)) != (len(p.cap_r), len(p.ell_r), len(p.box_h)):
+            self._changed = np.full(len(p), self._frame)
+        else:
+            same = [(getattr(p, f) == getattr(prev, f)).reshape(len(getattr(p, f)), -1).all(axis=1) for f in _FIELDS]
+            self._changed[~np.concatenate([np.all(same[k:k + 3], axis=0) for k in (0, 3, 6)])] = self._frame
+        return self._changed < self._frame
+
+    def cast(self, p: Primitives, bounds, keep: np.ndarray, intr: Intrinsics, roi: tuple[int, int, int, int], half: bool = False) -> np.ndarray:
+        """Full-resolution depth (inf: no hit) of the primitives where ``keep`` (unchanged this
+        frame) at the pixel centres of ``roi`` or, with ``half``, at the points half a pixel
+        right of and below them (a lattice that holds the coarse samples u0 + 1.5 + 4 k).
+        A set can have windows in several places (both hands' crops see the floor and wall)."""
+        u0, v0, u1, v1 = roi
+        mask = keep.tobytes()
+        since = self._changed[keep].max()
+        for key, (frame, z) in self._cache.items():
+            (w0, w1, w2, w3) = win = key[2]
+            if key[0] == mask and key[1] == half and frame >= since and w0 <= u0 and w1 <= v0 and u1 <= w2 and v1 <= w3:
+                break
+        else:
+            m = self.margin
+            win = (max(0, u0 - m), max(0, v0 - m), u1 + m, v1 + m)
+            us, vs = np.arange(win[0], win[2], dtype=float), np.arange(win[1], win[3], dtype=float)
+            if half:  # the same ray slopes as the coarse grid's, (u + 0.5 - cx) / fx, past the image edge too
+                us += 0.5
+                vs += 0.5
+                rx, ry = (us - intr.cx) / intr.fx, (vs - intr.cy) / intr.fy
+            else:
+                win = (win[0], win[1], min(intr.width, win[2]), min(intr.height, win[3]))
+                us, vs = us[: win[2] - win[0]], vs[: win[3] - win[1]]
+                rx_all, ry_all = _ray_table(intr)
+                rx, ry = rx_all[win[0]:win[2]], ry_all[win[1]:win[3]]
+            key, z = (mask, half, win), _cast(*_split(p, bounds, keep), us, vs, rx, ry)
+            self._cache[key] = (self._frame, z)
+            if len(self._cache) > self.windows:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(key)
+        return z[v0 - win[1]:v1 - win[1], u0 - win[0]:u1 - win[0]]
 
 
 # --------------------------------------------------------------------------------------------
@@ -554,7 +731,6 @@ def _largest_jump(far: np.ndarray) -> np.ndarray:
     """Per pixel, the depth step to the 4-neighbour (up, down, left, right; the image border
     repeats itself) with the largest magnitude, signed (neighbour minus pixel); the first of
     equal steps in that order wins."""
-    H, W = far.shape
     dv = far[1:] - far[:-1]  # down-step of row i = dv[i], up-step of row i + 1 = -dv[i]
     dh = far[:, 1:] - far[:, :-1]
     jump = np.zeros_like(far)

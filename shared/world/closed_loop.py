@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from functools import cache
 
 import numpy as np
 
@@ -54,19 +55,24 @@ from shared.messages import (
     Truth,
     TruthHand,
 )
-from shared.panda import gripper_min_distance, tcp_pose
+from shared.panda import gripper_min_distance, load_panda, tcp_pose
 from shared.taxonomy import HOLDING_CLASSES
 from shared.world.camera import (
     WFOV_2X2BINNED,
+    DepthMemo,
     Primitives,
     depth_mode,
-    render_depth,
+    render_depths,
     sensor_noise_for_crop,
 )
 from shared.world.episodes import CAMERA_TARGET, _slerp, _smooth, handover_point
-from shared.world.hand import BodyDims, HandModel, subject
+from shared.world.hand import BodyDims, HandModel, HandSkin, subject
 from shared.world.poses import HandPose, sample_pose, sample_untaxonomic_pose
-from shared.world.robot import robot_primitives, segment_blocked, segment_distances
+from shared.world.robot import (
+    point_segment_distances,
+    robot_primitives,
+    segment_blocked,
+)
 from shared.world.scene import (
     TABLE_HEIGHT,
     HandState,
@@ -121,11 +127,12 @@ FLINCH_S = 0.35
 FLINCH_HOLD_S = 1.0
 RETURN_S = 1.0
 CONTACT_RANGE_M = 0.40
-"""Gripper centre farther than this from the palm: no contact test at all."""
+"""Gripper centre (``GRIPPER_CENTRE``) farther than this from the palm: no contact test at all."""
 GRIPPER_CENTRE = np.array([0.0, 0.0, -0.045])
-GRIPPER_RADIUS = 0.16
-"""A sphere (TCP-frame centre, radius) that holds the bounding spheres of the Franka hand's and
-fingers' collision shapes at any width (they reach 0.155 m from that centre; tested)."""
+"""The middle of the Franka hand and fingers, TCP frame (all their shapes lie within 0.155 m)."""
+CONTACT_MARGIN_M = 1e-6
+"""A skin capsule goes to the exact test when a gripper shape's bounding sphere comes within
+this of it: zero would do, the margin only absorbs rounding."""
 _BACK = np.array([1.0, 0.0, 0.25]) / np.linalg.norm([1.0, 0.0, 0.25])
 """Towards the person (who stands at +x) and a little up: the direction of a flinch."""
 
@@ -233,6 +240,32 @@ def _horizontal(rng, lo: float, hi: float) -> np.ndarray:
     return np.array([0.5 * d * math.cos(a), d * math.sin(a), rng.uniform(-0.3, 0.3) * d])
 
 
+@cache
+def _gripper_spheres() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bounding spheres ``shared.panda.gripper_min_distance`` bounds the Franka hand's and
+    fingers' shapes with, in the TCP frame: centres at width 0 (n, 3), their shift per metre
+    of width (n, 3), radii (n,)."""
+    shapes = load_panda().gripper
+    centres = np.array([s.closed[:3, :3] @ s.center + s.closed[:3, 3] for s in shapes])
+    return centres, np.array([s.slide for s in shapes]), np.array([s.radius for s in shapes])
+
+
+def gripper_reach(T_tcp: np.ndarray, width: float, skin: HandSkin) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the skin's capsules and spheres that some gripper shape's bounding sphere
+    reaches (within ``CONTACT_MARGIN_M``), the gripper at ``T_tcp`` with the fingers ``width``
+    apart (base frame, as ``skin``).
+
+    Why: only these can touch the gripper, so ``gripper_min_distance`` over them alone is <= 0
+    exactly when it is over the whole skin, and building coal shapes for the rest (the exact
+    test's main cost) is saved; most ticks none is reached and there is no exact test at all."""
+    c0, slide, radii = _gripper_spheres()
+    c = (c0 + width * slide) @ T_tcp[:3, :3].T + T_tcp[:3, 3]
+    reach = radii[:, None] + CONTACT_MARGIN_M
+    caps = (point_segment_distances(c, skin.a, skin.b) - skin.r <= reach).any(axis=0)
+    spheres = (np.linalg.norm(c[:, None] - skin.sphere_c[None], axis=2) - skin.sphere_r <= reach).any(axis=0)
+    return np.flatnonzero(caps), np.flatnonzero(spheres)
+
+
 @dataclass
 class Event:
     t: float
@@ -287,6 +320,14 @@ class ClosedLoopWorld:
         self.robot_q: np.ndarray | None = None
         self.robot_width = 0.08
         self._robot_prims: Primitives | None = None
+        self._tcp_memo: tuple[np.ndarray, np.ndarray] | None = None
+        self._depth_memo = DepthMemo()
+        self._rest_T = rest_wrist(self.subject, self.person, side)
+        self._rest_T.setflags(write=False)  # handed to every scene while the arm hangs: shared, so read-only
+        d = BodyDims.of(self.subject)
+        sign = 1.0 if side == "left" else -1.0
+        self._shoulder = (self.person.T() @ np.array([0.0, sign * d.shoulder_half_width, d.shoulder_height, 1.0]))[:3]
+        self._reach = REACH_LIMIT * (d.upper_arm + d.forearm)
         self.scene: Scene = self._compose(0.0)
 
     # -- the person -------------------------------------------------------------------------------
@@ -315,7 +356,7 @@ class ClosedLoopWorld:
 
     def _wrist(self, t: float, pose: HandPose) -> np.ndarray:
         s = self.script
-        rest = rest_wrist(self.subject, self.person, self.side)
+        rest = self._rest_T
         if t < s.rest_s:
             return rest
         T = place_hand(pose, self.hand, self.person, self.palm_at(t)).T_base_wrist
@@ -335,16 +376,12 @@ class ClosedLoopWorld:
         """``T`` with its wrist pulled in along the line to the shoulder to within ``REACH_LIMIT``
         of the arm's length: drift, repositions and flinches add up, and a person stretches
         only so far."""
-        d = BodyDims.of(self.subject)
-        s = 1.0 if self.side == "left" else -1.0
-        shoulder = self.person.T() @ np.array([0.0, s * d.shoulder_half_width, d.shoulder_height, 1.0])
-        v = T[:3, 3] - shoulder[:3]
+        v = T[:3, 3] - self._shoulder
         n = float(np.linalg.norm(v))
-        most = REACH_LIMIT * (d.upper_arm + d.forearm)
-        if n <= most:
+        if n <= self._reach:
             return T
         T = T.copy()
-        T[:3, 3] = shoulder[:3] + v * (most / n)
+        T[:3, 3] = self._shoulder + v * (self._reach / n)
         return T
 
     def _compose(self, t: float) -> Scene:
@@ -368,10 +405,11 @@ class ClosedLoopWorld:
         """Advance to time ``t`` (s since the trial began) and react to the robot's state."""
         self.t = t
         if robot is not None:
-            self.robot_q = np.asarray(robot.q, dtype=float)
-            self.robot_width = float(robot.gripper_width)
-            self._robot_prims = robot_primitives(self.robot_q, self.robot_width)
-            T_tcp = tcp_pose(self.robot_q)
+            q, width = np.asarray(robot.q, dtype=float), float(robot.gripper_width)
+            if self._robot_prims is None or width != self.robot_width or not np.array_equal(q, self.robot_q):
+                self._robot_prims = robot_primitives(q, width)  # most ticks the arm stands still
+            self.robot_q, self.robot_width = q, width
+            T_tcp = self._tcp(q)
             if self.block_state == "hand" and robot.object_attached:
                 T_block = self.scene.object_pose(self.side)
                 if T_block is not None:
@@ -408,14 +446,12 @@ class ClosedLoopWorld:
         if self._contact_key is not None and self._contact_key[0] == key and np.abs(self._contact_key[1] - q).max() < 1e-5:
             return self._in_contact  # neither the hand nor the arm moved since the last test
         self._contact_key = (key, q.copy())
-        T_tcp = tcp_pose(q)
+        T_tcp = self._tcp(q)
         touching = False
         centre = T_tcp[:3, :3] @ GRIPPER_CENTRE + T_tcp[:3, 3]
         if np.linalg.norm(centre - self.scene.hand_position(self.side)) < CONTACT_RANGE_M:
             skin = self._skin()
-            gap = segment_distances(centre, centre, skin.a, skin.b, samples=1) - skin.r
-            near = np.flatnonzero(gap < GRIPPER_RADIUS)  # the exact test only where the bounding sphere reaches
-            near_s = np.flatnonzero(np.linalg.norm(skin.sphere_c - centre, axis=1) - skin.sphere_r < GRIPPER_RADIUS)
+            near, near_s = gripper_reach(T_tcp, float(width), skin)
             if len(near) or len(near_s):
                 capsules = [(skin.a[i], skin.b[i], float(skin.r[i])) for i in near]
                 spheres = [(skin.sphere_c[i], float(skin.sphere_r[i])) for i in near_s]
@@ -429,6 +465,15 @@ class ClosedLoopWorld:
                 self.events.append(Event(t, "person pulled back"))
         self._in_contact = touching
         return touching
+
+    def _tcp(self, q: np.ndarray) -> np.ndarray:
+        """``tcp_pose(q)``, remembered for the last ``q`` (the arm stands still most ticks, and
+        every tick and contact test asks for it)."""
+        if self._tcp_memo is None or not np.array_equal(q, self._tcp_memo[0]):
+            T = tcp_pose(q)
+            T.setflags(write=False)  # shared by every reader until the arm moves
+            self._tcp_memo = (q.copy(), T)
+        return self._tcp_memo[1]
 
     def _skin(self):
         """The hand's skin in the current scene, made once per scene (contacts test it often)."""
@@ -483,20 +528,22 @@ class ClosedLoopWorld:
         with the sensor's noise (robot and block included), zero ("no reading") elsewhere."""
         intr = self.scene.intrinsics
         frame = np.zeros((intr.height, intr.width), np.uint16)
-        prims = self._prims_base().transformed(self.scene.T_camera_base)
         r = self.crop_radius
+        crops = []
         for b in body.bodies:
             for chain in HAND_JOINTS.values():
                 if int(b.confidence[chain[1]]) == 0:
                     continue
                 hc = np.asarray(b.positions[chain[1]], dtype=float)
                 box = crop_box(hc, intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height, r)
-                if box is None:
-                    continue
-                u0, v0, u1, v1 = box
-                roi = (max(0, u0 - 2), max(0, v0 - 2), min(intr.width, u1 + 2), min(intr.height, v1 + 2))
-                ideal = render_depth(prims, intr, roi, coarse_beyond=float(hc[2]) + r + 0.05)
-                sub = sensor_noise_for_crop(ideal, intr, self.mode, self.noise_rng, roi, (float(hc[2]) - r, float(hc[2]) + r))
+                if box is not None:
+                    u0, v0, u1, v1 = box
+                    crops.append(((max(0, u0 - 2), max(0, v0 - 2), min(intr.width, u1 + 2), min(intr.height, v1 + 2)), float(hc[2])))
+        if crops:  # all crops of the frame in one render (see render_depths), then the noise crop by crop
+            prims = self._prims_base().transformed(self.scene.T_camera_base)
+            ideals = render_depths(prims, intr, [(roi, z + r + 0.05) for roi, z in crops], self._depth_memo)
+            for (roi, z), ideal in zip(crops, ideals):
+                sub = sensor_noise_for_crop(ideal, intr, self.mode, self.noise_rng, roi, (z - r, z + r))
                 view = frame[roi[1]:roi[3], roi[0]:roi[2]]
                 np.copyto(view, sub, where=view == 0)
         return DepthFrame(**self._stamp(stamp_ns), seq=seq, depth=frame)

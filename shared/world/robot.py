@@ -12,6 +12,7 @@ agreement with the meshes is enough.
 
 from __future__ import annotations
 
+import threading
 from functools import cache
 
 import numpy as np
@@ -37,11 +38,22 @@ def _frames() -> tuple[int, int]:
     return m.getFrameId("panda_link8"), m.getFrameId("panda_hand")
 
 
+_scratch = threading.local()
+
+
+def _data() -> pin.Data:
+    """Kinematics scratch for :func:`robot_primitives`, one per thread (making one costs a
+    third of a call)."""
+    data = getattr(_scratch, "data", None)
+    if data is None:
+        data = _scratch.data = load_panda().model.createData()
+    return data
+
+
 def robot_primitives(q, width: float) -> Primitives:
     """The arm at ``q`` with the fingers ``width`` apart, in panda_link0."""
-    panda = load_panda()
-    model = panda.model
-    data = model.createData()
+    model = load_panda().model
+    data = _data()
     pin.forwardKinematics(model, data, np.asarray(q, dtype=float))
     pin.updateFramePlacements(model, data)
     f8, fh = _frames()
@@ -89,3 +101,11 @@ def segment_distances(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarr
     u = np.clip(((pts[:, None, :] - a[None]) * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)  # (s, n)
     closest = a[None] + u[..., None] * ab[None]
     return np.linalg.norm(pts[:, None, :] - closest, axis=2).min(axis=0)
+
+
+def point_segment_distances(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact distances (m, n) from each point p[j] (m, 3) to each segment a[i]-b[i] (n, 3)."""
+    ab = b - a
+    denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    u = np.clip(((p[:, None, :] - a[None]) * ab[None]).sum(axis=2) / denom, 0.0, 1.0)
+    return np.linalg.norm(p[:, None, :] - (a[None] + u[..., None] * ab[None]), axis=2)

@@ -19,14 +19,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from shared.world.camera import NFOV_UNBINNED, DepthMode, Intrinsics, Primitives, render_depth, sensor_noise
-from shared.world.hand import BodyDims, HandModel, HandSkin, Subject, check_side, rot_z
-from shared.world.poses import HandPose, sample_pose
 from shared.body import JOINTS
 from shared.geometry import quat_xyzw
+from shared.world.camera import (
+    NFOV_UNBINNED,
+    DepthMode,
+    Intrinsics,
+    Primitives,
+    render_depth,
+    sensor_noise,
+)
+from shared.world.hand import BodyDims, HandModel, HandSkin, Subject, check_side, rot_z
+from shared.world.poses import HandPose, sample_pose
 
 TABLE_HEIGHT = 0.74
 """Table top above the floor (m); the table top is z = 0 of panda_link0."""
@@ -128,9 +136,10 @@ class Scene:
         return self.joints[_J["HAND_" + check_side(side).upper()]].copy()
 
     def hand_skin(self, side: str) -> HandSkin:
-        """The skin of one hand (capsules and the thenar sphere) in the base frame."""
+        """The skin of one hand (capsules and the thenar sphere) in the base frame. From the
+        hand model's memo of postures (``HandModel.posed``): composing the scene posed it."""
         st = self.hands[check_side(side)]
-        return self.hand_model.skin(st.pose.angles, side).transformed(st.T_base_wrist)
+        return self.hand_model.posed(st.pose.angles, side)[0].transformed(st.T_base_wrist)
 
     def object_pose(self, side: str) -> np.ndarray | None:
         """The held block's pose (4x4, base frame), or None."""
@@ -257,12 +266,64 @@ def compose(
 ) -> Scene:
     """Build the scene: body, both arms (two-link IK to each wrist), hands, block(s), table,
     floor and a wall ``wall_distance`` behind the person. Raises ValueError when a wrist is out
-    of reach or the camera pose is not a rigid transform."""
+    of reach or the camera pose is not a rigid transform.
+
+    The parts that depend only on the person (:func:`_body`) and an arm hanging at rest
+    (:func:`_rest_arm`) are memoized: a feed or a closed-loop trial composes a scene per frame
+    in which only the posed hand moves."""
     T_base_camera = np.asarray(T_base_camera, dtype=float)
     if T_base_camera.shape != (4, 4) or not np.all(np.abs(T_base_camera[:3, :3].T @ T_base_camera[:3, :3] - _EYE3) <= _ORTHO_TOL):
         raise ValueError("T_base_camera must be a 4x4 rigid transform")
     for side in hands:
         check_side(side)
+    body = _body(subj, person, wall_distance)
+    arms = []
+    for side in ("left", "right"):
+        st = hands.get(side)
+        arms.append(_rest_arm(subj, hand, person, body, side) if st is None else _arm(subj, hand, body, side, st.T_base_wrist, st.pose))
+    if body.far_x <= TABLE_NEAR_X + 0.2:
+        raise ValueError(f"the person stands at the robot's side of the table (front x = {body.far_x:.2f} m)")
+    joints, joint_R = body.joints.copy(), body.joint_R.copy()
+    for arm in arms:
+        joints[arm.joint_idx] = arm.joints
+        joint_R[arm.frame_idx] = arm.frames
+    blocks = [arm.block for arm in arms if arm.block is not None]
+    prims = Primitives(
+        np.concatenate([arm.cap_a for arm in arms] + [body.cap_a]),
+        np.concatenate([arm.cap_b for arm in arms] + [body.cap_b]),
+        np.concatenate([arm.cap_r for arm in arms] + [body.cap_r]),
+        body.ell_c.copy(), body.ell_R.copy(), body.ell_r.copy(),
+        np.concatenate([np.array([c for c, _, _ in blocks]).reshape(-1, 3), body.box_c]),
+        np.concatenate([np.array([R for _, R, _ in blocks]).reshape(-1, 3, 3), body.box_R]),
+        np.concatenate([np.array([h for _, _, h in blocks], dtype=float).reshape(-1, 3), body.box_h]),
+    )  # fmt: skip
+    return Scene(subj, hand, person, dict(hands), T_base_camera, mode, mode.intrinsics(), prims, joints, joint_R, body.far_x)
+
+
+@dataclass(frozen=True, eq=False)
+class _Body:
+    """The scene's parts that depend only on the person and the cell (read-only arrays): the
+    person frame's axes, the body's joints (the arms' entries left for :class:`_Arm`), the leg,
+    clavicle and neck capsules, the torso, hip and head ellipsoids, and table, floor and wall.
+    Compared and hashed by identity (a memo key of :func:`_rest_arm`)."""
+
+    R: np.ndarray
+    joints: np.ndarray
+    joint_R: np.ndarray
+    cap_a: np.ndarray
+    cap_b: np.ndarray
+    cap_r: np.ndarray
+    ell_c: np.ndarray
+    ell_R: np.ndarray
+    ell_r: np.ndarray
+    box_c: np.ndarray
+    box_R: np.ndarray
+    box_h: np.ndarray
+    far_x: float
+
+
+@lru_cache(maxsize=16)
+def _body(subj: Subject, person: Person, wall_distance: float) -> _Body:
     dims = BodyDims.of(subj)
     S = dims.stature
     P = person.T()
@@ -293,80 +354,93 @@ def compose(
         local[f"ANKLE_{s_name}"] = (0.0, s * dims.hip_half_width, 0.039 * S)
         local[f"FOOT_{s_name}"] = (0.13, s * (dims.hip_half_width + 0.01), 0.02)
     joints[[_J[name] for name in local]] = to_base(list(local.values()))
-
-    # capsules collected as blocks (a (n, 3), b (n, 3), r (n,)) and stacked once
-    blk_a: list[np.ndarray] = []
-    blk_b: list[np.ndarray] = []
-    blk_r: list[np.ndarray] = []
-
-    def caps(a, b, r):
-        blk_a.append(np.asarray(a, dtype=float).reshape(-1, 3))
-        blk_b.append(np.asarray(b, dtype=float).reshape(-1, 3))
-        blk_r.append(np.asarray(r, dtype=float).reshape(-1))
-
-    boxes_c, boxes_R, boxes_h = [], [], []
-    up = _UP
-    for side in ("left", "right"):
-        s_name = side.upper()
-        st = hands.get(side)
-        T_w = st.T_base_wrist if st is not None else rest_wrist(subj, person, side)
-        angles = st.pose.angles if st is not None else _REST_ANGLES
-        Rw, wrist = T_w[:3, :3], T_w[:3, 3]
-        shoulder = joints[_J[f"SHOULDER_{s_name}"]]
-        outward = Rp[:, 1] * (1.0 if side == "left" else -1.0)
-        elbow = _elbow(shoulder, wrist, dims.upper_arm, dims.forearm, Rw[:, 0], outward, -up)
-        skin_w, kp = hand.posed(angles, side)
-        j_hand = [_J[f"{jn}_{s_name}"] for jn in ("WRIST", "HAND", "HANDTIP", "THUMB")]
-        joints[_J[f"ELBOW_{s_name}"]] = elbow
-        joints[j_hand[0]] = wrist
-        joints[j_hand[1:]] = np.stack([kp["hand"], kp["handtip"], kp["thumb"]]) @ Rw.T + wrist
-        joint_R[j_hand] = Rw
-        joint_R[_J[f"ELBOW_{s_name}"]] = _frame_along(wrist - elbow, up)
-        joint_R[_J[f"SHOULDER_{s_name}"]] = _frame_along(elbow - shoulder, up)
-        # arm skin
-        f = (elbow - wrist) / _norm(elbow - wrist)
-        mid = wrist + 0.45 * (elbow - wrist)
-        caps(np.stack([shoulder, wrist + 0.012 * f, mid]), np.stack([elbow, mid, elbow]), (0.045, 0.028, 0.038))
-        # hand skin (capsules, then the thenar sphere as a zero-length capsule) and block
-        skin = skin_w.transformed(T_w)
-        caps(skin.a, skin.b, skin.r)
-        caps(skin.sphere_c, skin.sphere_c, skin.sphere_r)
-        if st is not None and st.pose.block is not None:
-            Tb = T_w @ st.pose.block.pose()
-            boxes_c.append(Tb[:3, 3])
-            boxes_R.append(Tb[:3, :3])
-            boxes_h.append(st.pose.block.half)
     # torso, head, legs
     leg = [(f"HIP_{s}", f"KNEE_{s}", f"ANKLE_{s}", f"CLAVICLE_{s}") for s in ("LEFT", "RIGHT")]
     ia = [_J[n] for h, k, a, c in leg for n in (h, k, a, c)]
     ib = [_J[n] for h, k, a, c in leg for n in (k, a, f"FOOT_{h[4:]}", f"SHOULDER_{h[4:]}")]
-    caps(joints[ia], joints[ib], (0.068, 0.05, 0.04, 0.05) * 2)
-    caps(joints[_J["NECK"]], to_base((0.01, 0.0, 0.88 * S)), 0.055)
+    cap_a = np.concatenate([joints[ia], joints[_J["NECK"]][None]])
+    cap_b = np.concatenate([joints[ib], to_base((0.01, 0.0, 0.88 * S))[None]])
+    cap_r = np.array((0.068, 0.05, 0.04, 0.05) * 2 + (0.055,))
     ell_c = [to_base((0.0, 0.0, 0.675 * S)), to_base((0.0, 0.0, dims.hip_height + 0.02)), joints[_J["HEAD"]]]
     ell_r = [
         (dims.torso_half_depth, 0.92 * dims.shoulder_half_width, 0.15 * S),
         (0.9 * dims.torso_half_depth, 1.45 * dims.hip_half_width, 0.07 * S),
         (0.1, 0.08, 0.115),
     ]
-    ell_R = [Rp, Rp, Rp]
     # the cell: table (top at z = 0) up to the person, floor, wall behind the person
     front = np.array([person.x, person.y]) - Rp[:2, 0] * (dims.torso_half_depth + 0.06)
     far_x = float(front[0])
-    if far_x <= TABLE_NEAR_X + 0.2:
-        raise ValueError(f"the person stands at the robot's side of the table (front x = {far_x:.2f} m)")
-    boxes_c += [np.array([(TABLE_NEAR_X + far_x) / 2, 0.0, -0.02]), np.array([0.0, 0.0, -TABLE_HEIGHT - 0.01])]
-    boxes_h += [np.array([(far_x - TABLE_NEAR_X) / 2, 0.8, 0.02]), np.array([6.0, 6.0, 0.01])]
-    boxes_R += [np.eye(3), np.eye(3)]
-    wall_c = to_base((-wall_distance, 0.0, 1.5))
-    boxes_c.append(wall_c)
-    boxes_R.append(Rp)
-    boxes_h.append(np.array([0.01, 4.0, 1.5]))
-    prims = Primitives(
-        np.concatenate(blk_a), np.concatenate(blk_b), np.concatenate(blk_r),
-        np.array(ell_c), np.array(ell_R), np.array(ell_r, dtype=float),
-        np.array(boxes_c), np.array(boxes_R), np.array(boxes_h, dtype=float),
-    )  # fmt: skip
-    return Scene(subj, hand, person, dict(hands), T_base_camera, mode, mode.intrinsics(), prims, joints, joint_R, far_x)
+    boxes_c = [np.array([(TABLE_NEAR_X + far_x) / 2, 0.0, -0.02]), np.array([0.0, 0.0, -TABLE_HEIGHT - 0.01]), to_base((-wall_distance, 0.0, 1.5))]
+    boxes_h = [np.array([(far_x - TABLE_NEAR_X) / 2, 0.8, 0.02]), np.array([6.0, 6.0, 0.01]), np.array([0.01, 4.0, 1.5])]
+    boxes_R = [np.eye(3), np.eye(3), Rp]
+    body = _Body(Rp, joints, joint_R, cap_a, cap_b, cap_r, np.array(ell_c), np.array([Rp, Rp, Rp]), np.array(ell_r, dtype=float),
+                 np.array(boxes_c), np.array(boxes_R), np.array(boxes_h, dtype=float), far_x)
+    _read_only(body)
+    return body
+
+
+@dataclass(frozen=True)
+class _Arm:
+    """One arm and hand of a scene (read-only arrays): its joints (``joints[joint_idx]``) and
+    frames (``joint_R[frame_idx]``), its capsules (upper arm, forearm, hand skin, the thenar
+    sphere as a zero-length capsule) and its block (centre, axes, half extents) or None."""
+
+    joint_idx: list[int]
+    joints: np.ndarray
+    frame_idx: list[int]
+    frames: np.ndarray
+    cap_a: np.ndarray
+    cap_b: np.ndarray
+    cap_r: np.ndarray
+    block: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+
+
+def _arm(subj: Subject, hand: HandModel, body: _Body, side: str, T_w: np.ndarray, pose: HandPose | None) -> _Arm:
+    """The arm of ``side`` reaching (two-link IK) to the wrist pose ``T_w``, its hand in
+    ``pose`` (None: the rest posture, no block)."""
+    dims = BodyDims.of(subj)
+    s_name = side.upper()
+    Rp = body.R
+    up = _UP
+    angles = pose.angles if pose is not None else _REST_ANGLES
+    Rw, wrist = T_w[:3, :3], T_w[:3, 3]
+    shoulder = body.joints[_J[f"SHOULDER_{s_name}"]]
+    outward = Rp[:, 1] * (1.0 if side == "left" else -1.0)
+    elbow = _elbow(shoulder, wrist, dims.upper_arm, dims.forearm, Rw[:, 0], outward, -up)
+    skin_w, kp = hand.posed(angles, side)
+    j_hand = [_J[f"{jn}_{s_name}"] for jn in ("WRIST", "HAND", "HANDTIP", "THUMB")]
+    joints = np.concatenate([elbow[None], wrist[None], np.stack([kp["hand"], kp["handtip"], kp["thumb"]]) @ Rw.T + wrist])
+    frames = np.stack([Rw, Rw, Rw, Rw, _frame_along(wrist - elbow, up), _frame_along(elbow - shoulder, up)])
+    f = (elbow - wrist) / _norm(elbow - wrist)
+    mid = wrist + 0.45 * (elbow - wrist)
+    skin = skin_w.transformed(T_w)
+    # upper arm, forearm (two), the hand's skin, then the thenar sphere as a zero-length capsule
+    cap_a = np.concatenate([np.stack([shoulder, wrist + 0.012 * f, mid]), skin.a, skin.sphere_c])
+    cap_b = np.concatenate([np.stack([elbow, mid, elbow]), skin.b, skin.sphere_c])
+    cap_r = np.concatenate([(0.045, 0.028, 0.038), skin.r, skin.sphere_r])
+    block = None
+    if pose is not None and pose.block is not None:
+        Tb = T_w @ pose.block.pose()
+        block = (Tb[:3, 3], Tb[:3, :3], np.asarray(pose.block.half, dtype=float))
+    return _Arm([_J[f"ELBOW_{s_name}"], *j_hand], joints, [*j_hand, _J[f"ELBOW_{s_name}"], _J[f"SHOULDER_{s_name}"]], frames,
+                cap_a, cap_b, cap_r, block)
+
+
+@lru_cache(maxsize=16)
+def _rest_arm(subj: Subject, hand: HandModel, person: Person, body: _Body, side: str) -> _Arm:
+    """An arm hanging at rest (:func:`rest_wrist`), the hand relaxed (memoized: the idle arm
+    of every frame of a feed or trial)."""
+    arm = _arm(subj, hand, body, side, rest_wrist(subj, person, side), None)
+    _read_only(arm)
+    return arm
+
+
+def _read_only(parts) -> None:
+    """Mark a memoized part's arrays read-only (a scene gets copies: they are shared)."""
+    for v in vars(parts).values():
+        for a in v if isinstance(v, tuple) else (v,):
+            if isinstance(a, np.ndarray):
+                a.setflags(write=False)
 
 
 # --------------------------------------------------------------------------------------------
