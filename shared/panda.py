@@ -41,7 +41,7 @@ import importlib.metadata
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -428,6 +428,21 @@ class CollisionScene:
         """True when the arm at q, fingers open to `width`, touches an obstacle (or itself)."""
         qf = _full_q(self._model, _arm_q(q), _width(width))
         return bool(pin.computeCollisions(self._model, self._data, self._broad, qf, True))
+
+    def checker(self, width: float = GRIPPER_WIDTH_MAX) -> Callable[[Sequence[float]], bool]:
+        """``collides`` for one fixed width, without the input checks: for the planner's
+        validity checker, which calls it hundreds of thousands of times per plan with 7
+        finite in-bounds values from OMPL. The checks and the per-call full-q array were half
+        the cost of a call (7.6 against 3.1 us measured); this writes into one buffer."""
+        model, data, broad = self._model, self._data, self._broad
+        qf = _full_q(model, Q_HOME, _width(width))
+        compute = pin.computeCollisions
+
+        def collides(q: Sequence[float]) -> bool:
+            qf[:7] = q
+            return bool(compute(model, data, broad, qf, True))
+
+        return collides
 
     def min_distance(self, q, width: float = GRIPPER_WIDTH_MAX) -> float:
         """Signed minimum distance (m) between the robot and the obstacles; <= 0 is contact,

@@ -121,6 +121,9 @@ def test_scene_primitives_and_broad_phase_agree_with_every_pair():
         assert scene.collides(q) == every_pair
         hits += every_pair
     assert 0 < hits < len(qs)
+    for width in (0.0, 0.04, P.GRIPPER_WIDTH_MAX):  # the planner's unchecked fast path agrees
+        fast = scene.checker(width)
+        assert [fast(list(q)) for q in qs] == [scene.collides(q, width) for q in qs]
     below_tcp = P.tcp_pose(P.Q_HOME)[:3, 3] - [0, 0, 0.1]  # 10 cm down the approach axis
     below = P.CollisionScene(spheres=[(below_tcp, 0.05)])
     assert not below.collides(P.Q_HOME)

@@ -145,10 +145,10 @@ def evaluate(cand: Candidate, q_start: np.ndarray, ik: IKSolver, scene: PlanScen
              width: float = GRIPPER_WIDTH_MAX) -> Candidate:
     """Decide a candidate's feasibility in place (IK, collision, occlusion); returns it.
     The gripper alone is tested first at both poses: if it touches the scene, no IK can help."""
-    if scene.gripper_grasp is not None and scene.gripper_grasp.touches(cand.grasp, width):
+    if scene.gripper_grasp.touches(cand.grasp, width):
         cand.outcome, cand.detail = IN_COLLISION, "grasp: the gripper itself touches the scene at the grasp pose"
         return cand
-    if scene.gripper_full is not None and scene.gripper_full.touches(cand.standoff, width):
+    if scene.gripper_full.touches(cand.standoff, width):
         cand.outcome, cand.detail = IN_COLLISION, "standoff: the gripper itself touches the scene at the standoff"
         return cand
     grasp = ik.solve(cand.grasp, [q_start], accept=_acceptor(scene.grasp, scene.sight, width))

@@ -14,8 +14,8 @@ can pass through the other between two checks). :func:`segment_free` applies the
 per segment with the tighter weighted sum, and tests recheck paths at a finer step.
 
 OMPL objects live only inside :func:`plan` (nanobind warns about leaks when they outlive the
-interpreter) and the validity checker does the minimum in Python: read the 7 values, call
-CollisionScene.collides.
+interpreter) and the validity checker does the minimum in Python: hand the 7 values to
+CollisionScene.checker's unchecked test.
 """
 
 from __future__ import annotations
@@ -94,8 +94,9 @@ def segment_free(scene: CollisionScene, qa, qb, resolution_m: float = DEFAULT_RE
     if n == 1:
         return True
     d = qb - qa
+    collides = scene.checker(width)
     for k in _bisection_order(n):
-        if scene.collides(qa + (k / n) * d, width):
+        if collides(qa + (k / n) * d):
             return False
     return True
 
@@ -175,10 +176,10 @@ def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, s
         bounds.setHigh(i, float(Q_MAX[i]))
     space.setBounds(bounds)
     ss = og.SimpleSetup(space)
-    collides = scene.collides
+    collides = scene.checker(width)
 
     def valid(state) -> bool:
-        return not collides(np.array(state[0:7]), width)
+        return not collides(state[0:7])
 
     ss.setStateValidityChecker(valid)
     si = ss.getSpaceInformation()

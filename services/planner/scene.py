@@ -11,14 +11,16 @@ something to the planner:
 - ``table`` and every other name (hand, forearm, body...): plain obstacles.
 
 Every obstacle but the block is grown by ``padding_m`` (tracking noise of the body tracker and
-the calibration error of the camera). Three :class:`shared.panda.CollisionScene` objects are
-built per request, about a millisecond each: ``full`` (everything: the path to the standoff,
-the drop, joint goals), ``grasp`` (everything but the block: the grasp pose and the approach)
-and ``sight`` (only the camera-to-block sight line, without self pairs: the occlusion test).
+the calibration error of the camera). Three :class:`shared.panda.CollisionScene` objects serve
+a request, each built when first needed (a few milliseconds each): ``full`` (everything: the
+path to the standoff, the drop, joint goals), ``grasp`` (everything but the block: the grasp
+pose and the approach) and ``sight`` (only the camera-to-block sight line, without self pairs:
+the occlusion test).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -142,33 +144,49 @@ def sight_line(eye: np.ndarray, target: np.ndarray, margin: float, radius: float
     return (tuple(eye + start * u), tuple(eye + stop * u), radius)
 
 
-@dataclass
 class PlanScene:
-    """The three collision scenes of a request (see the module docstring)."""
+    """The collision scenes of a request (see the module docstring), each built on first use.
 
-    full: CollisionScene
-    grasp: CollisionScene
-    sight: CollisionScene | None
-    """None when there is no camera or no block pose to look at."""
-    gripper_full: GripperCheck | None = None
-    """The gripper alone against everything (standoff pre-check)."""
-    gripper_grasp: GripperCheck | None = None
-    """The gripper alone against everything but the block (grasp pre-check)."""
+    Why lazily: in the closed-loop bench most failing grasp requests end at the gripper-alone
+    pre-checks (all ten candidates touch the scene), and the arm scenes they never use were
+    two thirds of their cost (a CollisionScene is about 3 ms to build, a gripper check 1.5 ms).
+    A joint request needs only ``full``."""
+
+    def __init__(self, full: Primitives, grasp: Primitives, sight_line: tuple | None):
+        self._full, self._grasp, self._line = full, grasp, sight_line
+
+    @functools.cached_property
+    def full(self) -> CollisionScene:
+        """Everything: the path to the standoff, the drop, joint goals."""
+        return self._full.scene()
+
+    @functools.cached_property
+    def grasp(self) -> CollisionScene:
+        """Everything but the block: the grasp pose and the approach."""
+        return self.full if self._grasp is self._full else self._grasp.scene()
+
+    @functools.cached_property
+    def sight(self) -> CollisionScene | None:
+        """The camera-to-block sight line alone; None when there is no camera or no block pose."""
+        return None if self._line is None else CollisionScene(capsules=[self._line], include_self=False)
+
+    @functools.cached_property
+    def gripper_full(self) -> GripperCheck:
+        """The gripper alone against everything (standoff pre-check)."""
+        return self._full.gripper_check()
+
+    @functools.cached_property
+    def gripper_grasp(self) -> GripperCheck:
+        """The gripper alone against everything but the block (grasp pre-check)."""
+        return self.gripper_full if self._grasp is self._full else self._grasp.gripper_check()
 
 
 def build_scene(obstacles: list[Obstacle], padding: float, eye: np.ndarray | None = None,
                 target: np.ndarray | None = None, sight_margin: float = 0.06, sight_radius: float = 0.01) -> PlanScene:
-    """Build the request's scenes; raises ValueError naming a malformed obstacle."""
+    """The request's scenes; raises ValueError naming a malformed obstacle (at once: the
+    obstacles are converted here, only the collision structures wait for their first use)."""
     full = to_primitives(obstacles, padding)
     has_block = any(ob.name == BLOCK for ob in obstacles)
     grasp = to_primitives(obstacles, padding, skip=(BLOCK,)) if has_block else full
-    full_scene = full.scene()
-    grasp_scene = grasp.scene() if has_block else full_scene
-    sight = None
-    if eye is not None and target is not None:
-        line = sight_line(eye, target, sight_margin, sight_radius)
-        if line is not None:
-            sight = CollisionScene(capsules=[line], include_self=False)
-    gfull = full.gripper_check()
-    ggrasp = grasp.gripper_check() if has_block else gfull
-    return PlanScene(full_scene, grasp_scene, sight, gfull, ggrasp)
+    line = sight_line(eye, target, sight_margin, sight_radius) if eye is not None and target is not None else None
+    return PlanScene(full, grasp, line)
