@@ -113,3 +113,43 @@ def test_bad_requests_name_the_problem():
     far = req.object_pose.model_copy(update={"position": (0.1, 0.9, 0.3)})
     with pytest.raises(ValueError, match="block"):
         p.plan(req.model_copy(update={"object_pose": far}))
+
+
+def test_the_path_ends_with_a_straight_lead_in_and_a_shorter_one_when_the_full_one_is_blocked():
+    """Under blocks held from above (lifting, pinch-top) the full 12 cm lead-in from below
+    often ends in the table; the planner then tries 6 cm before giving up the lead-in. Every
+    chosen lead-in is straight: the TCP's last stretch to the standoff lies on the approach
+    axis."""
+    from shared.panda import tcp_pose
+
+    planner = Planner()
+    rng = np.random.default_rng(3)
+    used = set()
+    for _ in range(12):
+        res = planner.plan(handover_request(rng, "lifting"))
+        if not res.ok:
+            continue
+        chosen = next(c for c in res.candidates if c.index == res.chosen)
+        lead = next((m for m in (0.12, 0.06) if f"then {m:.2f} m straight in" in chosen.detail), None)
+        if lead is None:
+            continue
+        used.add(lead)
+        Ts, Tg = _pose(chosen.standoff_pose), _pose(chosen.grasp_pose)
+        axis = (Tg[:3, 3] - Ts[:3, 3]) / np.linalg.norm(Tg[:3, 3] - Ts[:3, 3])
+        path = np.asarray(res.trajectory.positions)
+        tcp = np.array([tcp_pose(q)[:3, 3] for q in path])
+        back = (Ts[:3, 3] - tcp) @ axis  # how far before the standoff, along the approach
+        k = len(tcp)  # the trailing samples that lie less than the lead-in before the standoff
+        while k > 0 and -1e-3 <= back[k - 1] <= lead - 0.005:
+            k -= 1
+        tail = tcp[k:]
+        assert len(tail) >= 2 and back[k:].max() > lead - 0.02  # the whole lead-in, not a piece
+        off = (tail - Ts[:3, 3]) - np.outer((tail - Ts[:3, 3]) @ axis, axis)
+        assert np.linalg.norm(off, axis=1).max() < 0.003
+    assert used == {0.12, 0.06}
+
+
+def _pose(p):
+    from shared.geometry import pose_matrix
+
+    return pose_matrix(p)

@@ -153,10 +153,10 @@ class Planner:
         side = getattr(request, "side", None) or "right"
         return ours_grasp(request.label, T_wrist, T_obj, size, side)
 
-    def _lead_in(self, scene, cand: Candidate) -> np.ndarray | None:
-        """Joint waypoints from the lead-in pose (``lead_in_m`` farther back along the approach
-        axis than the standoff) to the standoff, on the straight line and collision-free, or
-        None when there is no such line (the search then goes to the standoff directly).
+    def _lead_in(self, scene, cand: Candidate) -> tuple[np.ndarray, float] | None:
+        """(joint waypoints, length) from a lead-in pose farther back along the approach axis
+        than the standoff to the standoff, on the straight line and collision-free, or None
+        when there is no such line. ``lead_in_m`` is tried first, then half of it.
 
         Why: the executive backs off whenever the TCP comes within ``too_close_m`` (20 cm) of a
         hand outside the approach region, and the standoff itself lies within 20 cm of the
@@ -164,21 +164,27 @@ class Planner:
         zone outside the region (seen in the closed-loop bench: pinch-side approaches backed
         off, replanned and backed off again until the trial timed out). Searched to the lead-in
         instead, the path's last stretch runs inside the approach region, as the paper's
-        "follow plan, then grasp inside the cone" intends."""
+        "follow plan, then grasp inside the cone" intends. Why half as a second try: under a
+        block held low in a lifting or pinch-top grasp the full line from below ends in the
+        table, and 6 cm still takes the path's end out of the 20 cm zone (the standoff lies
+        15-17 cm under the palm there)."""
         s = self.settings
-        T_lead = cand.standoff.copy()
         axis = cand.grasp[:3, 3] - cand.standoff[:3, 3]
         axis /= max(float(np.linalg.norm(axis)), 1e-9)
-        T_lead[:3, 3] = cand.standoff[:3, 3] - s.lead_in_m * axis
-        out = straight_approach(self.ik, scene, cand.q_standoff, cand.standoff, T_lead, s.approach_step_m,
-                                s.approach_cone_deg, s.motion_resolution_m)
-        return out.path[::-1].copy() if out.ok else None
+        for length in (s.lead_in_m, 0.5 * s.lead_in_m):
+            T_lead = cand.standoff.copy()
+            T_lead[:3, 3] = cand.standoff[:3, 3] - length * axis
+            out = straight_approach(self.ik, scene, cand.q_standoff, cand.standoff, T_lead, s.approach_step_m,
+                                    s.approach_cone_deg, s.motion_resolution_m)
+            if out.ok:
+                return out.path[::-1].copy(), length
+        return None
 
     def _grasp(self, request: PlanRequest, q_start: np.ndarray, deadline: float) -> PlanResult:
         s = self.settings
         base = self.base_grasp(request)
         scene = self._scene(request, np.array(request.object_pose.position, dtype=float))
-        reply = dict(stamp_ns=request.stamp_ns, cell=request.cell, request_id=request.request_id)
+        reply = {"stamp_ns": request.stamp_ns, "cell": request.cell, "request_id": request.request_id}
         if scene.full.collides(q_start, GRIPPER_WIDTH_MAX):
             return PlanResult(**reply, ok=False, error="start configuration in collision with the scene or itself")
         cands = feasible_goals(base, q_start, self.ik, scene, s.standoff_m,
@@ -186,6 +192,24 @@ class Planner:
         order = sorted((c for c in cands if c.feasible), key=lambda c: c.distance)
         chosen: Candidate | None = None
         to_standoff = approach = None
+        # candidates with an approach but no lead-in are planned to only when none with a
+        # lead-in can be: entering the cone from outside the hand's 20 cm zone is worth more
+        # than the nearer goal
+        unled: list[tuple[Candidate, np.ndarray]] = []
+
+        def search(cand: Candidate, ap: np.ndarray, led: tuple[np.ndarray, float] | None) -> bool:
+            nonlocal chosen, to_standoff, approach
+            lead = None if led is None else led[0]
+            res = self._search(scene.full, q_start, cand.q_standoff if lead is None else lead[0], deadline)
+            if not res.ok:
+                cand.outcome, cand.detail = "plan_failed", res.reason
+                return False
+            chosen, approach = cand, ap
+            to_standoff = res.path if lead is None else np.vstack([res.path, lead[1:]])
+            cand.detail = "chosen" + (" (straight line)" if res.direct else f" (RRT-Connect, {len(res.path)} waypoints)") \
+                + ("" if led is None else f", then {led[1]:.2f} m straight in along the approach")
+            return True
+
         for cand in order:
             if chosen is not None:
                 cand.detail = f"feasible; candidate {chosen.index} was chosen"
@@ -199,14 +223,18 @@ class Planner:
                 cand.outcome, cand.detail = "plan_failed", f"approach: {ap.reason}"
                 continue
             lead = self._lead_in(scene.full, cand) if s.lead_in_m > 0 else None
-            res = self._search(scene.full, q_start, cand.q_standoff if lead is None else lead[0], deadline)
-            if not res.ok:
-                cand.outcome, cand.detail = "plan_failed", res.reason
+            if lead is None and s.lead_in_m > 0:
+                cand.detail = "feasible, no straight lead-in: kept in reserve"
+                unled.append((cand, ap.path))
                 continue
-            path = res.path if lead is None else np.vstack([res.path, lead[1:]])
-            chosen, to_standoff, approach = cand, path, ap.path
-            cand.detail = "chosen" + (" (straight line)" if res.direct else f" (RRT-Connect, {len(res.path)} waypoints)") \
-                + ("" if lead is None else f", then {s.lead_in_m:.2f} m straight in along the approach")
+            search(cand, ap.path, lead)
+        for cand, ap in unled:
+            if chosen is not None:
+                cand.detail = f"feasible; candidate {chosen.index} was chosen"
+            elif deadline - time.perf_counter() < MIN_SEARCH_S:
+                cand.outcome, cand.detail = "not_tried", "feasible, but the time budget was spent before planning it"
+            else:
+                search(cand, ap, None)
         outcomes = [c.message() for c in cands]
         if chosen is None:
             counts = {}
