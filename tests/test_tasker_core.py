@@ -16,8 +16,13 @@ import pytest
 from services.planner.core import Planner
 from services.robot_sim.core import RobotSim
 from services.tasker.core import Executive, Observation, PlanReply, Seen
-from shared.geometry import matrix_pose
+from shared.body import CONFIDENCE_HIGH, CONFIDENCE_LOW, HAND_JOINTS
+from shared.panda import Q_HOME
+from shared.geometry import matrix_pose, pose_matrix
 from shared.messages import (
+    Body,
+    BodyFrame,
+    JOINT_COUNT,
     CameraInfo,
     Control,
     GraspEstimate,
@@ -94,6 +99,19 @@ class World:
         self.requests: list[PlanRequest] = []
         self.records: list[TrialRecord] = []
         self.states: list[TaskerState] = []
+        self.tracked: dict[str, int] | None = None
+        """Per side, the body tracker's confidence in the palm joint (None: no body frames)."""
+
+    def body(self) -> BodyFrame:
+        """The tracker's frame: only the palm joints, at ``tracked``'s confidence."""
+        T = pose_matrix(CAMERA.base_from_camera)
+        P, C = np.zeros((JOINT_COUNT, 3), np.float32), np.zeros(JOINT_COUNT, np.uint8)
+        for h in self.hands:
+            j = HAND_JOINTS[h.side][1]
+            P[j] = T[:3, :3].T @ (np.asarray(h.frames()[0].hand_position) - T[:3, 3])
+            C[j] = self.tracked.get(h.side, 0)
+        orient = np.tile(np.array([0, 0, 0, 1], np.float32), (JOINT_COUNT, 1))
+        return BodyFrame(stamp_ns=1, bodies=[Body(body_id=0, positions=P, orientations=orient, confidence=C)])
 
     def tick(self):
         truth = Truth(stamp_ns=1, hands=[])
@@ -104,6 +122,7 @@ class World:
             truth.hands.append(th)
         self.sim.observe_truth(truth)
         obs = Observation(estimates=dict(self.seen), camera=CAMERA, robot=Seen(self.sim.state(1), self.now),
+                          body=None if self.tracked is None else Seen(self.body(), self.now),
                           truth=Seen(truth, self.now), plan_replies=self.replies, controls=self.controls)
         self.replies, self.controls = [], []
         for m in self.ex.tick(obs, self.now):
@@ -243,6 +262,60 @@ def test_a_hand_within_20_cm_outside_the_cone_makes_the_robot_back_off(planner):
     other.visible = False  # the other hand goes away: the handover resumes
     assert w.run(15.0, until=lambda w: w.records)
     assert w.records[0].outcome == "success" and w.records[0].backoffs >= 1
+
+
+AWAY = Q_HOME + np.array([-0.6, 0, 0, 0, 0, 0, 0])
+"""An arm configuration away from home, turned from the person."""
+
+
+class NoGrasps:
+    """The real planner for joint goals; every grasp request fails (the robot stays put)."""
+
+    def __init__(self, planner):
+        self.planner = planner
+
+    def plan(self, request):
+        if request.kind == "grasp":
+            raise ValueError("no grasp in this test")
+        return self.planner.plan(request)
+
+
+def test_a_hand_hidden_from_the_camera_keeps_its_class_then_the_arm_clears_the_view(planner):
+    """The body tracker reports a palm it cannot see as LOW (the arm in the way), and the crop
+    of such a hand is misread. The executive holds the last class for occlusion_hold_s rather
+    than stop on the misreading; still hidden after that, it takes the arm home out of the
+    view at once, not after home_after_s (made 30 s here, so only the hidden hand explains it)."""
+    hand = Hand()
+    w = World(NoGrasps(planner), [hand], TaskerSettings(home_after_s=30.0))
+    w.tracked = {"right": CONFIDENCE_HIGH}
+    assert w.run(3.0, until=lambda w: w.operator == "find feasible goals")
+    w.sim = RobotSim(q0=AWAY)  # the arm stands where an earlier path left it
+    w.run(1.0)
+    assert not w.ex.at_home() and set(w.ops(since=w.now - 1.0)) == {"find feasible goals"}
+    t = w.now
+    hand.label = "others"  # what the classifier makes of the half-hidden crop
+    w.tracked["right"] = CONFIDENCE_LOW
+    w.run(0.6)
+    assert w.ops(since=t) == ["find feasible goals"]
+    assert w.ex.estimate.label == "on-open-palm" and w.ex.hand_hidden()
+    assert not [r for r in w.requests if r.kind == "joint"]
+    w.run(1.0)  # the hold (1 s) runs out with the hand still hidden
+    assert "wait for human" in w.ops(since=t)
+    home = [r for r in w.requests if r.kind == "joint" and np.allclose(r.q_goal, Q_HOME)]
+    assert home and home[0].stamp_ns / 1e9 - t < 1.6
+    w.run(5.0)
+    assert w.ex.at_home()
+    # the same misreading in plain view is believed: no hold, no trip home
+    w2 = World(NoGrasps(planner), [Hand()], TaskerSettings(home_after_s=30.0))
+    w2.tracked = {"right": CONFIDENCE_HIGH}
+    assert w2.run(3.0, until=lambda w: w.operator == "find feasible goals")
+    w2.sim = RobotSim(q0=AWAY)
+    w2.run(1.0)
+    w2.hands[0].label = "others"
+    w2.run(0.6)
+    assert w2.operator == "wait for human" and not w2.ex.hand_hidden()
+    w2.run(2.0)
+    assert not [r for r in w2.requests if r.kind == "joint"]
 
 
 def test_an_empty_hand_is_never_approached(planner):

@@ -40,7 +40,7 @@ from services.tasker import scene
 from services.tasker.operators import MEMORY, OPERATORS, PREDICATES
 from services.tasker.rlds import Executor, Status
 from services.tasker.trial import Trial
-from shared.body import HAND_JOINTS
+from shared.body import CONFIDENCE_LOW, HAND_JOINTS
 from shared.geometry import matrix_pose, pose_matrix
 from shared.messages import (
     BodyFrame,
@@ -217,7 +217,7 @@ class Executive:
         self.note = ""
         self._out: list[Message] = []
         # perception
-        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "ok_at": -math.inf,
+        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "ok_at": -math.inf, "hidden": False,
                               "recent": deque(maxlen=self.s.pose_window)} for side in SIDES}
         self.target: str | None = None
         self.last_presented = -math.inf
@@ -371,9 +371,14 @@ class Executive:
             est = seen.msg if seen is not None else None
             fresh = (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status == "ok"
                      and est.hand_position is not None)
-            if fresh:
+            hidden = est is not None and self._hidden(side, est)
+            tr["hidden"] = hidden
+            if hidden:
+                fresh = False
+            elif fresh:
                 tr["ok_at"] = self.now
-            elif (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status in OCCLUDED
+            if (not fresh and est is not None and self.now - seen.at <= s.perception_timeout_s
+                    and (est.status in OCCLUDED or hidden)
                     and tr["seen"] is not None and self.now - tr["ok_at"] <= s.occlusion_hold_s):
                 # the tracker still places the hand but the camera cannot see it (the arm is in
                 # the way): it is where it was a moment ago, not gone
@@ -408,6 +413,26 @@ class Executive:
         self.T_object = self._steady_object(self.target) if has else None
         if has:
             self.last_holding_hand = self.now
+
+    def _hidden(self, side: str, est: GraspEstimate) -> bool:
+        """The body tracker reports this hand's palm as predicted, not seen (confidence LOW):
+        something, most often our own arm, stands between the camera and the hand.
+
+        Why it matters: the crop around a hidden hand holds a fraction of its points, and the
+        classifier reads such a crop as an empty hand or another grasp (seen in the closed-loop
+        bench: a lifting grasp read as "others" and "pinch-side" for 25 s while the arm, halted
+        by Wait for human on those very readings, stood in the camera's way). So an estimate of
+        a hidden hand is treated like an occluded one: the last classification is held for
+        ``occlusion_hold_s``, and Wait for human takes the arm home out of the view."""
+        b = self.obs.body
+        if b is None or self.now - b.at > self.s.perception_timeout_s:
+            return False
+        j = HAND_JOINTS[side][1]
+        return any(body.body_id == est.body_id and int(body.confidence[j]) == CONFIDENCE_LOW for body in b.msg.bodies)
+
+    def hand_hidden(self) -> bool:
+        """The hand the predicates are about is hidden from the camera (see :meth:`_hidden`)."""
+        return self.target in self._track and self._track[self.target]["hidden"]
 
     def _steady_object(self, side: str) -> np.ndarray | None:
         """The block pose the plans use: of the last ``pose_window`` estimates of this hand that

@@ -58,8 +58,10 @@ def open_gripper(x: Executive) -> Status:
 
 def wait_for_human(x: Executive) -> Status:
     """Stop and wait at home for a stable hand holding the block over the table. Away from home
-    for ``home_after_s`` with perception alive (someone is there but not presenting), go home;
-    with perception stale, stay stopped: never move on stale data."""
+    for ``home_after_s`` with perception alive (someone is there but not presenting), go home,
+    and at once when the hand is hidden from the camera (the arm is likely what hides it, and
+    standing still there keeps it hidden); with perception stale, stay stopped: never move on
+    stale data."""
     x.note = "waiting for a stable hand holding the block over the table"
     if not x.halt(keep=("home",)):
         return RUNNING
@@ -67,7 +69,7 @@ def wait_for_human(x: Executive) -> Status:
         x.open_if_empty()
     if x.at_home():
         return RUNNING
-    if x.motion_active("home") or (x.perception_fresh() and x.now - x.last_presented >= x.s.home_after_s):
+    if x.motion_active("home") or (x.perception_fresh() and (x.hand_hidden() or x.now - x.last_presented >= x.s.home_after_s)):
         x.note = "waiting; going home"
         x.go_joint(Q_HOME, "home")
     return RUNNING
