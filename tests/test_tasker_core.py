@@ -283,8 +283,9 @@ class NoGrasps:
 def test_a_hand_hidden_from_the_camera_keeps_its_class_then_the_arm_clears_the_view(planner):
     """The body tracker reports a palm it cannot see as LOW (the arm in the way), and the crop
     of such a hand is misread. The executive holds the last class for occlusion_hold_s rather
-    than stop on the misreading; still hidden after that, it takes the arm home out of the
-    view at once, not after home_after_s (made 30 s here, so only the hidden hand explains it)."""
+    than stop on the misreading (following the tracker's place of the hand); still hidden
+    after that, it takes the arm home out of the view at once, not after home_after_s (made
+    30 s here, so only the hidden hand explains it)."""
     hand = Hand()
     w = World(NoGrasps(planner), [hand], TaskerSettings(home_after_s=30.0))
     w.tracked = {"right": CONFIDENCE_HIGH}
@@ -299,6 +300,10 @@ def test_a_hand_hidden_from_the_camera_keeps_its_class_then_the_arm_clears_the_v
     assert w.ops(since=t) == ["find feasible goals"]
     assert w.ex.estimate.label == "on-open-palm" and w.ex.hand_hidden()
     assert not [r for r in w.requests if r.kind == "joint"]
+    hand.wrist = hand.wrist + np.array([0.0, 0.01, 0.0])  # the tracker still places it: its place is followed
+    w.tick()
+    assert np.allclose(w.ex._track["right"]["pos"], hand.frames()[0].hand_position)
+    assert w.ex.estimate.label == "on-open-palm"
     w.run(1.0)  # the hold (1 s) runs out with the hand still hidden
     assert "wait for human" in w.ops(since=t)
     home = [r for r in w.requests if r.kind == "joint" and np.allclose(r.q_goal, Q_HOME)]

@@ -92,6 +92,13 @@ def _voted(recent) -> GraspEstimate:
     return recent[-1]
 
 
+def _class_held(est: GraspEstimate, held: GraspEstimate) -> GraspEstimate:
+    """``est`` (of a hidden hand: its place is the tracker's, its class is not to be trusted)
+    with the class of ``held``, the hand's voted estimate from before it was hidden."""
+    return est.model_copy(update={"status": "ok", "label": held.label, "probabilities": held.probabilities,
+                                  "entropy": held.entropy, "hand_has_obj": held.hand_has_obj, "grasp_pose": None})
+
+
 @dataclass
 class Seen:
     """A message and when the shell received it (the executive's clock, seconds)."""
@@ -217,7 +224,8 @@ class Executive:
         self.note = ""
         self._out: list[Message] = []
         # perception
-        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "ok_at": -math.inf, "hidden": False,
+        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "src": None,
+                              "ok_at": -math.inf, "hidden": False,
                               "recent": deque(maxlen=self.s.pose_window)} for side in SIDES}
         self.target: str | None = None
         self.last_presented = -math.inf
@@ -369,17 +377,20 @@ class Executive:
             tr = self._track[side]
             seen = obs.estimates.get(side)
             est = seen.msg if seen is not None else None
-            fresh = (est is not None and self.now - seen.at <= s.perception_timeout_s and est.status == "ok"
-                     and est.hand_position is not None)
-            hidden = est is not None and self._hidden(side, est)
+            live = est is not None and self.now - seen.at <= s.perception_timeout_s
+            fresh = live and est.status == "ok" and est.hand_position is not None
+            hidden = live and self._hidden(side, est)
             tr["hidden"] = hidden
-            if hidden:
-                fresh = False
-            elif fresh:
+            if fresh and not hidden:
                 tr["ok_at"] = self.now
-            if (not fresh and est is not None and self.now - seen.at <= s.perception_timeout_s
-                    and (est.status in OCCLUDED or hidden)
-                    and tr["seen"] is not None and self.now - tr["ok_at"] <= s.occlusion_hold_s):
+            hold = (live and (hidden or est.status in OCCLUDED) and tr["seen"] is not None
+                    and self.now - tr["ok_at"] <= s.occlusion_hold_s)
+            src = est
+            if hidden:
+                fresh = hold and est.hand_position is not None and est.hand_pose is not None
+                if fresh:  # the tracker still places the hand: follow its place, keep its class
+                    est = _class_held(est, _voted(tr["recent"]))
+            if not fresh and hold:
                 # the tracker still places the hand but the camera cannot see it (the arm is in
                 # the way): it is where it was a moment ago, not gone
                 tr["streak"] += 1
@@ -391,14 +402,14 @@ class Executive:
             if fresh:
                 pos = np.asarray(est.hand_position, dtype=float)
                 tr["motion"] = float(np.linalg.norm(pos - tr["pos"])) if tr["pos"] is not None and tr["streak"] else math.inf
-                if tr["seen"] is not est:
+                if tr["src"] is not src:  # a new estimate, not the last one read again
                     tr["recent"].append(est)
-                tr["pos"], tr["streak"], tr["seen"] = pos, tr["streak"] + 1, est
+                tr["pos"], tr["streak"], tr["seen"], tr["src"] = pos, tr["streak"] + 1, est, src
                 observed.append(side)
                 if _voted(tr["recent"]).hand_has_obj:
                     holding.append(side)
             else:
-                tr["streak"], tr["motion"], tr["seen"] = 0, math.inf, None
+                tr["streak"], tr["motion"], tr["seen"], tr["src"] = 0, math.inf, None, None
                 tr["recent"].clear()
         # the hand the predicates are about: a holding hand over the table before one that is
         # not (a hand resting at the side may be misread as holding), then any holding hand,
@@ -421,9 +432,10 @@ class Executive:
         Why it matters: the crop around a hidden hand holds a fraction of its points, and the
         classifier reads such a crop as an empty hand or another grasp (seen in the closed-loop
         bench: a lifting grasp read as "others" and "pinch-side" for 25 s while the arm, halted
-        by Wait for human on those very readings, stood in the camera's way). So an estimate of
-        a hidden hand is treated like an occluded one: the last classification is held for
-        ``occlusion_hold_s``, and Wait for human takes the arm home out of the view."""
+        by Wait for human on those very readings, stood in the camera's way). So a hidden hand
+        keeps its last class for ``occlusion_hold_s`` while its place follows the tracker (a
+        drifting hand must move its block), and after that Wait for human takes the arm home
+        out of the view."""
         b = self.obs.body
         if b is None or self.now - b.at > self.s.perception_timeout_s:
             return False
