@@ -148,9 +148,10 @@ class PlanScene:
     """The collision scenes of a request (see the module docstring), each built on first use.
 
     Why lazily: in the closed-loop bench most failing grasp requests end at the gripper-alone
-    pre-checks (all ten candidates touch the scene), and the arm scenes they never use were
-    two thirds of their cost (a CollisionScene is about 3 ms to build, a gripper check 1.5 ms).
-    A joint request needs only ``full``."""
+    pre-checks (all ten candidates touch the scene), and building the scenes they never use
+    (``grasp`` and ``sight``, about 3 ms each, and one gripper check, 1.5 ms) was about a
+    quarter of their cost (measured: 17-19 ms of CPU a request before, 13 ms after). A joint
+    request needs only ``full``."""
 
     def __init__(self, full: Primitives, grasp: Primitives, sight_line: tuple | None):
         self._full, self._grasp, self._line = full, grasp, sight_line
