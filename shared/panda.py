@@ -272,7 +272,9 @@ def _pose(T, what: str) -> np.ndarray:
 _scratch = threading.local()
 
 
-def _arm_data() -> pin.Data:
+def arm_data() -> pin.Data:
+    """Kinematics scratch of the arm model, one per thread (making one costs about as much as
+    the forward kinematics it serves): for tcp_pose, tcp_jacobian and shared.world.robot."""
     data = getattr(_scratch, "arm", None)
     if data is None:
         data = _scratch.arm = load_panda().model.createData()
@@ -287,7 +289,7 @@ def within_limits(q, tol: float = 0.0) -> bool:
 
 def tcp_pose(q) -> np.ndarray:
     """Pose (4x4) of the TCP frame in the base frame `panda_link0` for arm configuration q."""
-    panda, data = load_panda(), _arm_data()
+    panda, data = load_panda(), arm_data()
     pin.framesForwardKinematics(panda.model, data, _arm_q(q))
     return data.oMf[panda.tcp_frame].homogeneous.copy()
 
@@ -300,7 +302,7 @@ def tcp_jacobian(q, reference: str = "local") -> np.ndarray:
     "local_world_aligned" (TCP origin velocity in base axes)."""
     if reference not in _JACOBIAN_FRAMES:
         raise ValueError(f"unknown Jacobian reference {reference!r}; expected one of {', '.join(_JACOBIAN_FRAMES)}")
-    panda, data = load_panda(), _arm_data()
+    panda, data = load_panda(), arm_data()
     return pin.computeFrameJacobian(panda.model, data, _arm_q(q), panda.tcp_frame, _JACOBIAN_FRAMES[reference])
 
 

@@ -224,9 +224,8 @@ class Executive:
         self.note = ""
         self._out: list[Message] = []
         # perception
-        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "src": None,
-                              "ok_at": -math.inf, "hidden": False,
-                              "recent": deque(maxlen=self.s.pose_window)} for side in SIDES}
+        self._track = {side: {"streak": 0, "pos": None, "motion": math.inf, "seen": None, "ok_at": -math.inf,
+                              "hidden": False, "recent": deque(maxlen=self.s.pose_window)} for side in SIDES}
         self.target: str | None = None
         self.last_presented = -math.inf
         """Last time a holding hand was stable over the table (for Wait's way home)."""
@@ -402,14 +401,14 @@ class Executive:
             if fresh:
                 pos = np.asarray(est.hand_position, dtype=float)
                 tr["motion"] = float(np.linalg.norm(pos - tr["pos"])) if tr["pos"] is not None and tr["streak"] else math.inf
-                if tr["src"] is not src:  # a new estimate, not the last one read again
+                if tr["seen"] is not src:  # a new estimate, not the last one read again
                     tr["recent"].append(est)
-                tr["pos"], tr["streak"], tr["seen"], tr["src"] = pos, tr["streak"] + 1, est, src
+                tr["pos"], tr["streak"], tr["seen"] = pos, tr["streak"] + 1, src
                 observed.append(side)
                 if _voted(tr["recent"]).hand_has_obj:
                     holding.append(side)
             else:
-                tr["streak"], tr["motion"], tr["seen"], tr["src"] = 0, math.inf, None, None
+                tr["streak"], tr["motion"], tr["seen"] = 0, math.inf, None
                 tr["recent"].clear()
         # the hand the predicates are about: a holding hand over the table before one that is
         # not (a hand resting at the side may be misread as holding), then any holding hand,

@@ -12,13 +12,12 @@ agreement with the meshes is enough.
 
 from __future__ import annotations
 
-import threading
 from functools import cache
 
 import numpy as np
 import pinocchio as pin
 
-from shared.panda import GRIPPER_WIDTH_MAX, load_panda
+from shared.panda import GRIPPER_WIDTH_MAX, arm_data, load_panda
 from shared.world.camera import Primitives
 
 LINK_RADII = (0.075, 0.065, 0.06, 0.06, 0.055, 0.05)
@@ -38,22 +37,10 @@ def _frames() -> tuple[int, int]:
     return m.getFrameId("panda_link8"), m.getFrameId("panda_hand")
 
 
-_scratch = threading.local()
-
-
-def _data() -> pin.Data:
-    """Kinematics scratch for :func:`robot_primitives`, one per thread (making one costs a
-    third of a call)."""
-    data = getattr(_scratch, "data", None)
-    if data is None:
-        data = _scratch.data = load_panda().model.createData()
-    return data
-
-
 def robot_primitives(q, width: float) -> Primitives:
     """The arm at ``q`` with the fingers ``width`` apart, in panda_link0."""
     model = load_panda().model
-    data = _data()
+    data = arm_data()
     pin.forwardKinematics(model, data, np.asarray(q, dtype=float))
     pin.updateFramePlacements(model, data)
     f8, fh = _frames()
@@ -92,15 +79,9 @@ def segment_blocked(origin: np.ndarray, target: np.ndarray, prims: Primitives, m
 
 def segment_distances(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray, samples: int = 24) -> np.ndarray:
     """Distance from the segment p0-p1 to each segment a[i]-b[i], by sampling p0-p1 finely and
-    projecting onto each a-b exactly (error at most half a sample step; ``samples=1``: exact
-    distances from the point p0)."""
+    projecting onto each a-b exactly (error at most half a sample step)."""
     t = np.linspace(0.0, 1.0, samples)[:, None]
-    pts = p0 + (p1 - p0) * t  # (s, 3)
-    ab = b - a  # (n, 3)
-    denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
-    u = np.clip(((pts[:, None, :] - a[None]) * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)  # (s, n)
-    closest = a[None] + u[..., None] * ab[None]
-    return np.linalg.norm(pts[:, None, :] - closest, axis=2).min(axis=0)
+    return point_segment_distances(p0 + (p1 - p0) * t, a, b).min(axis=0)
 
 
 def point_segment_distances(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
