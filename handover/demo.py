@@ -172,7 +172,7 @@ def run_demo(
     seen: dict[int, dict[str, str]] = defaultdict(dict)
     summary: dict = {"feed": str(path), "panel_url": panel_url, "rrd": str(rrd) if telemetry else None, "recording_id": rid if telemetry else None}
     trials: dict = {"trials": [], "table": []}
-    http = httpx.Client(base_url=panel_url, timeout=5.0)
+    http = httpx.Client(base_url=panel_url, timeout=5.0, headers={"Authorization": f"Bearer {token}"})  # reads need it beyond loopback
     try:
         with Bus(watch, "demo-cli") as bus:
             health = HealthMonitor(bus)

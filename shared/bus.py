@@ -3,8 +3,11 @@
 Every payload goes through :mod:`handover.shared.codec`; every topic is bound to its message type in
 :mod:`handover.shared.topics`, so the helpers take a :class:`~handover.shared.topics.Topic` and check that the
 message matches it. A received payload that does not decode or validate is counted per message
-kind, logged once per kind with the reason, and dropped: a service never dies of bad input.
-An exception raised by a subscriber's callback is counted and logged the same way.
+kind and per reason code (the codec raises nothing but :class:`~handover.shared.codec.DecodeError`,
+whatever the bytes), logged with the reason, and dropped: a service never dies of bad input.
+An exception raised by a subscriber's callback is counted and logged the same way. Logging is
+rate-limited per kind of failure (:class:`Counters`): a flood of bad payloads costs a few log
+lines, not a line -- or a traceback -- per payload.
 
 Zenoh runs callbacks on its own threads, so callbacks must be quick: :meth:`Bus.latest` keeps
 only the newest message (what a 10 Hz executive wants) and counts what it overwrote.
@@ -48,16 +51,30 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     return conf
 
 
-class Counters:
-    """What a service reports in its heartbeat: traffic, decode errors per kind, last error."""
+LOG_INTERVAL_S = 10.0
+"""Least time between two log lines about the same kind of failure."""
 
-    def __init__(self) -> None:
+
+class Counters:
+    """What a service reports in its heartbeat: traffic, decode errors per kind, last error.
+
+    The one place errors are counted and logged. ``decode_errors`` counts per message kind
+    (the heartbeat's figure); ``errors`` counts every error by (kind, reason code). A kind of
+    failure -- one (kind, code) pair -- is logged when first seen, then at most once every
+    ``log_interval_s`` with how many were dropped since its last line, so the log stays bounded
+    however fast bad payloads come.
+    """
+
+    def __init__(self, log_interval_s: float = LOG_INTERVAL_S, clock: Callable[[], float] = time.monotonic) -> None:
         self._lock = threading.Lock()
         self.msgs_in = 0
         self.msgs_out = 0
         self.decode_errors: Counter[str] = Counter()
+        self.errors: Counter[tuple[str, str]] = Counter()
         self.last_error: str | None = None
-        self._logged: set[str] = set()
+        self._log_interval_s = log_interval_s
+        self._clock = clock
+        self._last_logged: dict[tuple[str, str], tuple[float, int]] = {}  # key -> (when, count then)
 
     def received(self) -> None:
         with self._lock:
@@ -67,16 +84,26 @@ class Counters:
         with self._lock:
             self.msgs_out += 1
 
-    def error(self, kind: str, reason: str, decode_error: bool = True) -> None:
-        """Count an error of ``kind``; log it the first time this kind fails."""
+    def error(self, kind: str, reason: str, decode_error: bool = True, code: str = "error",
+              exc: BaseException | None = None) -> None:
+        """Count an error of ``kind`` with its reason ``code``; log it unless this kind of
+        failure was logged less than ``log_interval_s`` ago (``exc``: add its traceback)."""
+        key = (kind, code)
         with self._lock:
             if decode_error:
                 self.decode_errors[kind] += 1
+            self.errors[key] += 1
+            count = self.errors[key]
             self.last_error = f"{kind}: {reason}" if not reason.startswith(kind) else reason
-            first = kind not in self._logged
-            self._logged.add(kind)
-        if first:
-            log.warning("dropped a bad %s (further ones are counted, not logged): %s", kind, reason)
+            now = self._clock()
+            last = self._last_logged.get(key)
+            if last is not None and now - last[0] < self._log_interval_s:
+                return
+            self._last_logged[key] = (now, count)
+        what = f"dropped a bad {kind}" if decode_error else f"{kind} failed"
+        since = f"{count - last[1] - 1} more since the last line" if last is not None else "first of its kind"
+        log.log(logging.ERROR if exc is not None else logging.WARNING, "%s (%s; %s, logged at most every %g s): %s",
+                what, code, since, self._log_interval_s, reason, exc_info=exc)
 
 
 class Latest:
@@ -145,8 +172,9 @@ class Bus:
         self.counters.sent()
 
     def put_raw(self, key: str, payload: bytes) -> None:
-        """Put bytes on a key as they are (tests use it to send malformed payloads)."""
-        self._session.put(key, payload)
+        """Put bytes on a key as they are (tests use it to send malformed payloads; it blocks
+        rather than drops under congestion, so every one of them arrives)."""
+        self._session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     def subscribe(self, topic: topics.Topic, callback: Callable[[Any], None], service: str | None = None) -> None:
         """Call ``callback(msg)`` for each valid message on ``topic``; bad ones are counted."""
@@ -155,15 +183,15 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 msg = decode(sample.payload.to_bytes(), topic.type)
-            except DecodeError as exc:
-                self.counters.error(kind, str(exc))
+            except DecodeError as exc:  # the codec raises nothing else
+                self.counters.error(kind, str(exc), code=exc.code)
                 return
             self.counters.received()
             try:
                 callback(msg)
             except Exception as exc:  # a bug in a handler must not kill the session's thread
-                self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False)
-                log.exception("handler for %s failed", kind)
+                self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False,
+                                    code=type(exc).__name__, exc=exc)
 
         self._keep.append(self._session.declare_subscriber(topic.key(self.cell, service), on_sample))
 
@@ -204,7 +232,7 @@ class Bus:
             try:
                 request = decode(payload.to_bytes() if payload is not None else b"", topic.type)
             except DecodeError as exc:
-                self.counters.error(kind, str(exc))
+                self.counters.error(kind, str(exc), code=exc.code)
                 query.reply_err(f"bad request: {exc}")
                 return
             self.counters.received()
@@ -215,8 +243,8 @@ class Bus:
                 query.reply_err(f"bad request: {exc}")
                 return
             except Exception as exc:
-                self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False)
-                log.exception("queryable %s failed", kind)
+                self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False,
+                                    code=type(exc).__name__, exc=exc)
                 query.reply_err(f"internal error: {type(exc).__name__}: {exc}")
                 return
             query.reply(query.key_expr, encode(reply))

@@ -23,10 +23,23 @@ from handover.shared.codec import ArrayOf
 from handover.shared.taxonomy import GraspClass
 
 CELL_PATTERN = r"^[A-Za-z0-9_\-]+$"
+TRIAL_ID_PATTERN = r"^trial-(?:[A-Za-z0-9]{1,32}-)?[0-9]{1,9}$"
+"""The tasker's trial ids: ``trial-<run_id>-<n>`` (run_id: base36 of its start time, so ids stay
+unique across restarts) or ``trial-<n>`` (the lockstep bench). The panel accepts no other."""
 JOINT_COUNT = 32
 """Joints per body in the Azure Kinect Body Tracking SDK layout (see handover.shared.body)."""
 ARM_DOF = 7
 """The Franka Panda's arm joints."""
+MAX_BODIES = 10
+"""Most bodies in one BodyFrame. The Azure Kinect tracker follows the handful of people in its
+view (the Kinect v2 tracked six) and a handover cell sees one or two; ten leaves room, and keeps
+the per-frame work of a consumer bounded (issue 13: 200 bodies cost the classifier 3.4 s)."""
+DEPTH_MAX_SIDE = 1024
+"""Largest side of a depth image: the Azure Kinect's largest depth mode is 1024x1024
+(WFOV unbinned); a bigger image is no camera's and is refused at decode time."""
+TRAJECTORY_MAX_SAMPLES = 60_000
+"""Most samples in one trajectory: a minute at the Panda's 1 kHz control rate (the planner
+samples at 100 Hz)."""
 
 Vec3 = tuple[float, float, float]
 Side = Literal["left", "right"]
@@ -71,7 +84,7 @@ class DepthFrame(Message):
 
     frame_id: str = "depth_camera_link"
     seq: int = Field(default=0, ge=0, description="frame counter from the camera")
-    depth: ArrayOf("uint16", (None, None)) = Field(description="H x W depth in millimetres")
+    depth: ArrayOf("uint16", (None, None), max_len=DEPTH_MAX_SIDE) = Field(description="H x W depth in millimetres")
 
     @property
     def height(self) -> int:
@@ -119,7 +132,7 @@ class BodyFrame(Message):
     """The body tracker's output for one depth frame: zero or more bodies."""
 
     frame_id: str = "depth_camera_link"
-    bodies: list[Body] = Field(default_factory=list)
+    bodies: list[Body] = Field(default_factory=list, max_length=MAX_BODIES)
 
 
 class TruthHand(Model):
@@ -232,7 +245,20 @@ class Box(Model):
         return s
 
 
-Obstacle = Sphere | Capsule | Box
+class Cylinder(Model):
+    """A solid cylinder: its axis is ``pose``'s z, ``length`` its full height along it (centred
+    on ``pose``), as shape_msgs/SolidPrimitive and coal.Cylinder have it. A kind of its own
+    because the capsule of the same axis and radius closes the space beside the flat ends
+    (cans in MoveIt / MotionBenchMaker scenes)."""
+
+    kind: Literal["cylinder"] = "cylinder"
+    name: str = ""
+    pose: Pose
+    radius: float = Field(gt=0)
+    length: float = Field(gt=0, description="full height along the pose's z axis, metres")
+
+
+Obstacle = Sphere | Capsule | Box | Cylinder
 
 
 def trajectory_problem(times, positions, velocities) -> str | None:
@@ -256,9 +282,9 @@ class Trajectory(Model):
     """A time-parameterized joint trajectory of the arm (positions, velocities at times)."""
 
     trajectory_id: str = ""
-    times: ArrayOf("float64", (None,)) = Field(description="seconds from start, increasing")
-    positions: ArrayOf("float64", (None, ARM_DOF))
-    velocities: ArrayOf("float64", (None, ARM_DOF))
+    times: ArrayOf("float64", (None,), max_len=TRAJECTORY_MAX_SAMPLES) = Field(description="seconds from start, increasing")
+    positions: ArrayOf("float64", (None, ARM_DOF), max_len=TRAJECTORY_MAX_SAMPLES)
+    velocities: ArrayOf("float64", (None, ARM_DOF), max_len=TRAJECTORY_MAX_SAMPLES)
 
     @model_validator(mode="after")
     def _lengths(self):

@@ -8,6 +8,7 @@ service). Each service has its own section here, so one model lists every knob.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -37,17 +38,31 @@ class BusSettings(Section):
 
 
 class PanelSettings(Section):
-    """panel: where it listens, who may steer, and which services it waits for."""
+    """panel: where it listens, who may steer and read, which services it waits for, and where
+    it keeps the finished trials (``services/panel/ledger.py`` and ``intake.py`` say why)."""
 
-    host: str = Field(default="127.0.0.1", description="bind address; 0.0.0.0 only inside a container")
+    host: str = Field(default="127.0.0.1", description="bind address; 0.0.0.0 only inside a container; beyond loopback, reads need the token too")
     port: int = Field(default=8080, ge=1, le=65535)
-    token: str | None = Field(default=None, description="bearer token for mutating endpoints; generated when unset")
+    token: str | None = Field(
+        default=None,
+        description="bearer token for mutating endpoints (and for reads when host is beyond loopback); generated when unset, "
+        "written to token_file and shown only by its first characters",
+    )
+    token_file: Path | None = Field(default=None, description="where a generated token is written (mode 600); default <cache_dir>/runs/panel-<cell>.token")
+    allowed_hosts: list[str] = Field(
+        default_factory=lambda: ["localhost", "127.0.0.1", "::1"],
+        description="Host header names the panel answers (panel.host is added unless it is 0.0.0.0 or ::); any other Host is a 400 "
+        "(DNS rebinding)",
+    )
     required: list[str] = Field(
         default_factory=lambda: ["camera_replay", "classifier", "planner", "tasker", "robot_sim"],
         description="services whose liveliness /readyz requires",
     )
     timeline_length: int = Field(default=200, ge=1, le=10000, description="operator changes kept for the timeline")
-    trials_kept: int = Field(default=1000, ge=1, le=100000, description="finished trial records kept")
+    trials_kept: int = Field(default=1000, ge=1, le=100000, description="finished trial records kept; once full, new ones are refused and counted, never evicted")
+    trials_db: Path | None = Field(default=None, description="SQLite file of the finished trials; default <cache_dir>/runs/panel-<cell>.sqlite3; ':memory:' keeps them for this run only")
+    trials_rate_hz: float = Field(default=1.0, gt=0, le=100, description="trial records accepted per second on average (a trial lasts seconds); more are refused and counted")
+    trials_burst: int = Field(default=10, ge=1, le=1000, description="trial records accepted at once before trials_rate_hz applies")
     events_period_s: float = Field(default=0.2, gt=0, le=5, description="shortest interval between two live updates")
 
 
@@ -279,6 +294,14 @@ class Settings(BaseSettings):
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     tasker: TaskerSettings = Field(default_factory=TaskerSettings)
     robot_sim: RobotSimSettings = Field(default_factory=RobotSimSettings)
+
+    def cache_root(self) -> Path:
+        """Where generated and kept files go: ``cache_dir`` when set, else
+        ``$XDG_CACHE_HOME/handover`` (``~/.cache/handover``). The one rule for the feeds
+        (handover.world.episodes), the panel's trial ledger and its token file."""
+        if self.cache_dir is not None:
+            return Path(self.cache_dir)
+        return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "handover"
 
 
 def settings_errors(exc: Exception) -> list[str]:

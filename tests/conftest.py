@@ -7,7 +7,9 @@ import random
 import socket
 import subprocess
 import sys
+import tempfile
 import uuid
+from pathlib import Path
 
 import pytest
 
@@ -34,10 +36,15 @@ def free_port_block(n: int) -> int:
     raise RuntimeError("no free port block")
 
 
+_SERVICE_CACHE = Path(tempfile.mkdtemp(prefix="handover-test-cache-"))
+"""The cache folder of the services the tests start (their panels' trial ledgers and tokens)."""
+
+
 def start_service(name: str, cell: str, listen: int, connect: list[int] = (), capture: bool = False, **env) -> subprocess.Popen:
     """``python -m services.<name>`` on explicit loopback endpoints, with extra HANDOVER_ env."""
     e = dict(
         os.environ,
+        HANDOVER_CACHE_DIR=str(_SERVICE_CACHE),  # a panel's ledger and token file stay out of ~/.cache
         HANDOVER_CELL=cell,
         HANDOVER_HEARTBEAT_S="0.3",
         HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{listen}"]',

@@ -60,6 +60,16 @@ def running_system(cell, monkeypatch):
         runner.join(timeout=20)
 
 
+def _wait_js(page, expression: str, timeout_s: float = 10.0) -> None:
+    """Poll ``expression`` in the page until it is true. Not ``page.wait_for_function``: that
+    evaluates strings inside the page, which the panel's Content-Security-Policy (no
+    'unsafe-eval') refuses, as it should; ``page.evaluate`` comes from the browser's side."""
+    deadline = time.monotonic() + timeout_s
+    while not page.evaluate(expression):
+        assert time.monotonic() < deadline, f"still false after {timeout_s} s: {expression}"
+        time.sleep(0.05)
+
+
 def test_page_shows_the_live_system_and_pause_stops_the_operator(running_system, tmp_path):
     from playwright.sync_api import expect, sync_playwright
 
@@ -76,11 +86,11 @@ def test_page_shows_the_live_system_and_pause_stops_the_operator(running_system,
             expect(page.locator("#live")).to_have_text("live", timeout=15_000)
 
             # live: the version moves and the feed's frame moves, without a reload
-            page.wait_for_function("document.body.dataset.version !== undefined", timeout=10_000)
+            _wait_js(page, "document.body.dataset.version !== undefined")
             v0 = int(page.evaluate("document.body.dataset.version"))
             feed0 = page.locator("#feed").inner_text()
-            page.wait_for_function(f"Number(document.body.dataset.version) > {v0 + 5}", timeout=10_000)
-            page.wait_for_function(f"document.getElementById('feed').innerText !== {feed0!r}", timeout=10_000)
+            _wait_js(page, f"Number(document.body.dataset.version) > {v0 + 5}")
+            _wait_js(page, f"document.getElementById('feed').innerText !== {feed0!r}")
             expect(page.locator("#feed")).to_contain_text("feed: playing", timeout=15_000)
 
             # health: every service alive

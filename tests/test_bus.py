@@ -1,15 +1,16 @@
 """The bus over real Zenoh sessions on loopback: typed traffic, bad payloads, queries, liveliness."""
 
 import logging
+import struct
 import time
 
 import numpy as np
 import pytest
 
 from handover.shared import topics
-from handover.shared.bus import BusError, wait_for
-from handover.shared.codec import encode
-from handover.shared.messages import Control, DepthFrame, PlanRequest, PlanResult, RobotState
+from handover.shared.bus import BusError, Counters, wait_for
+from handover.shared.codec import MAGIC, SCHEMA_VERSION, encode
+from handover.shared.messages import MAX_BODIES, Body, BodyFrame, Control, DepthFrame, PlanRequest, PlanResult, RobotState
 
 
 def _settle():
@@ -33,7 +34,7 @@ def test_publish_refuses_the_wrong_type(bus_pair):
         a.publish(topics.DEPTH, Control(stamp_ns=0, action="start"))
 
 
-def test_malformed_payload_is_counted_logged_once_and_dropped(bus_pair, cell, caplog):
+def test_malformed_payload_is_counted_logged_once_per_kind_of_failure_and_dropped(bus_pair, cell, caplog):
     a, b = bus_pair
     got = []
     b.subscribe(topics.CONTROL, got.append)
@@ -46,9 +47,12 @@ def test_malformed_payload_is_counted_logged_once_and_dropped(bus_pair, cell, ca
         assert wait_for(lambda: got, 3)
     assert [m.action for m in got] == ["pause"]  # the good one still arrives, the bad ones do not
     assert b.counters.decode_errors["Control"] == 2
+    assert b.counters.errors[("Control", "magic")] == 1 and b.counters.errors[("Control", "wrong_type")] == 1
     assert "is a RobotState, not a Control" in b.counters.last_error
-    warnings = [r for r in caplog.records if "dropped a bad Control" in r.getMessage()]
-    assert len(warnings) == 1 and "bad magic" in warnings[0].getMessage()
+    warnings = [r.getMessage() for r in caplog.records if "dropped a bad Control" in r.getMessage()]
+    assert len(warnings) == 2  # one line per kind of failure, each with its reason
+    assert "(magic;" in warnings[0] and "bad magic" in warnings[0]
+    assert "(wrong_type;" in warnings[1] and "is a RobotState" in warnings[1]
 
 
 def test_a_failing_handler_does_not_stop_delivery(bus_pair):
@@ -126,3 +130,102 @@ def test_liveliness(bus_pair):
     assert wait_for(lambda: ("camera_replay", True) in changes, 3)
     a.close()
     assert wait_for(lambda: ("camera_replay", False) in changes, 5)
+
+
+# --------------------------------------------------------------------------------------------
+# Bounded inputs (issue 13): hostile payloads are counted by reason and dropped, never raised
+# into the subscriber, and a flood of them costs a bounded number of log lines.
+
+
+def _raw(header: bytes) -> bytes:
+    return struct.pack("<4sHHI", MAGIC, SCHEMA_VERSION, 0, len(header)) + header
+
+
+def _deep_body_frame(depth: int = 5000) -> bytes:
+    return _raw(b'{"type":"BodyFrame","v":1,"body":{"bodies":' + b"[" * depth + b"]" * depth + b'},"arrays":[]}')
+
+
+def _body(i: int) -> Body:
+    return Body(body_id=i, positions=np.zeros((32, 3), np.float32), orientations=np.tile(np.float32([0, 0, 0, 1]), (32, 1)),
+                confidence=np.zeros(32, np.uint8))
+
+
+def test_hostile_payloads_are_counted_by_reason_never_raised(bus_pair, cell):
+    a, b = bus_pair
+    got = []
+    b.subscribe(topics.BODY, got.append)
+    _settle()
+    key = topics.BODY.key(cell)
+    crowd = BodyFrame.model_construct(stamp_ns=0, cell=cell, frame_id="depth_camera_link", bodies=[_body(i) for i in range(200)])
+    hostile = {
+        "header_depth": _deep_body_frame(),
+        "header_shape": _raw(b'{"type":"BodyFrame","v":1,"body":{},"arrays":7}'),
+        "array_spec": _raw(b'{"type":"BodyFrame","v":1,"body":{},"arrays":[["<f4",[1],"0",4]]}'),
+        "header_json": _raw(b'{"type":"BodyFrame","v":1,"body":{"stamp_ns":' + b"7" * 5000 + b'},"arrays":[]}'),
+        "too_long": encode(crowd),
+    }
+    for payload in hostile.values():
+        a.put_raw(key, payload)
+    a.publish(topics.BODY, BodyFrame(stamp_ns=9, bodies=[_body(i) for i in range(MAX_BODIES)]))
+    assert wait_for(lambda: got and b.counters.decode_errors["BodyFrame"] == len(hostile), 5), dict(b.counters.errors)
+    assert len(got) == 1 and len(got[0].bodies) == MAX_BODIES  # the honest frame still arrives
+    assert {code: b.counters.errors[("BodyFrame", code)] for code in hostile} == dict.fromkeys(hostile, 1)
+    assert not [k for k in b.counters.errors if k[1] == "internal"]  # every failure had a named reason
+
+
+def test_a_flood_of_bad_payloads_logs_a_bounded_number_of_lines(bus_pair, cell, caplog):
+    a, b = bus_pair
+    b.counters = Counters(log_interval_s=3600)  # a slow machine must not reopen the gate mid-flood
+    b.subscribe(topics.BODY, lambda msg: None)
+    _settle()
+    key = topics.BODY.key(cell)
+    kinds = [_deep_body_frame(), b"\x00not a handover message", _raw(b'{"type":"BodyFrame","v":1,"body":[],"arrays":[]}')]
+    n = 10_000
+    with caplog.at_level(logging.INFO, logger="handover.bus"):
+        for i in range(n):
+            a.put_raw(key, kinds[i % len(kinds)])
+        assert wait_for(lambda: b.counters.decode_errors["BodyFrame"] == n, 30), b.counters.decode_errors
+    lines = [r for r in caplog.records if r.name == "handover.bus"]
+    assert len(lines) == len(kinds), [r.getMessage() for r in lines]  # one per kind of failure within the interval
+    assert not any(r.exc_info for r in lines)  # no traceback per message
+    assert sum(b.counters.errors.values()) == n
+    assert b.counters.errors[("BodyFrame", "header_depth")] == len(range(0, n, 3))
+
+
+def test_a_failing_handler_logs_its_traceback_at_a_bounded_rate(bus_pair, caplog):
+    a, b = bus_pair
+    seen = []
+
+    def handler(msg):
+        seen.append(msg)
+        raise KeyError("missing")
+
+    b.subscribe(topics.CONTROL, handler)
+    _settle()
+    with caplog.at_level(logging.WARNING, logger="handover.bus"):
+        for i in range(50):
+            a.publish(topics.CONTROL, Control(stamp_ns=i, action="pause"))
+        assert wait_for(lambda: len(seen) == 50, 5)
+    lines = [r for r in caplog.records if r.name == "handover.bus"]
+    assert len(lines) == 1 and lines[0].exc_info is not None  # the first one shows where the bug is
+    assert b.counters.errors[("Control handler", "KeyError")] == 50
+    assert b.counters.decode_errors["Control"] == 0
+
+
+def test_counters_log_each_kind_of_failure_once_per_interval(caplog):
+    now = [100.0]
+    counters = Counters(log_interval_s=10.0, clock=lambda: now[0])
+    with caplog.at_level(logging.WARNING, logger="handover.bus"):
+        for _ in range(500):
+            counters.error("BodyFrame", "BodyFrame: header nests 900 deep", code="header_depth")
+        counters.error("BodyFrame", "BodyFrame: bad magic", code="magic")
+        now[0] += 9.9
+        counters.error("BodyFrame", "BodyFrame: header nests 900 deep", code="header_depth")
+        assert len(caplog.records) == 2
+        now[0] += 0.2  # the interval has passed since the first line
+        counters.error("BodyFrame", "BodyFrame: header nests 901 deep", code="header_depth")
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 3
+    assert "(header_depth; first of its kind" in lines[0] and "(magic; first of its kind" in lines[1]
+    assert "(header_depth; 500 more since the last line" in lines[2] and "901 deep" in lines[2]
+    assert counters.decode_errors["BodyFrame"] == 503 and counters.errors[("BodyFrame", "header_depth")] == 502

@@ -23,6 +23,7 @@ from tests.conftest import free_port, loopback_settings
 
 TOKEN = "s3cret-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+BASE = "http://127.0.0.1:8080"
 
 
 @pytest.fixture
@@ -39,7 +40,8 @@ def panel(cell):
     store = PanelStore(settings, health)
     bus.declare_alive()
     app = create_app(store, BusOutbox(bus, health), TOKEN)
-    with TestClient(app) as client:
+    # the Host must be one the panel answers to (TestClient's default "testserver" is a 400 now)
+    with TestClient(app, base_url=BASE) as client:
         yield client, store, probe, heard, app
     probe.close()
     bus.close()
@@ -218,23 +220,33 @@ def test_status_holds_what_the_bus_said(panel):
     assert [c["name"] for c in s["class_colors"]] == list(GRASP_CLASSES)
 
 
-def _trial(i, method, outcome="success", **kw):
-    return TrialRecord(stamp_ns=i, trial_id=f"t{i}", method=method, outcome=outcome, **kw)
+def _trial(i, method, outcome="success", cell="cell0", **kw):
+    return TrialRecord(stamp_ns=i, cell=cell, trial_id=f"trial-run1-{i}", method=method, outcome=outcome, **kw)
 
 
-def test_trials_and_table(panel):
+def _announce(store, *ids):
+    """What the tasker does while a trial runs: name it in its TaskerState."""
+    for tid in ids:
+        store.on_tasker(TaskerState(stamp_ns=1, cell=store.settings.cell, tick=1, operator="approach", trial_id=tid))
+
+
+def test_trials_and_table(panel, cell):
     client, store, _, _, app = panel
-    store.on_trial(_trial(1, "ours", plans_followed=2, plans_reached=1, grasp_attempts=1, grasp_successes=1,
-                          action_execution_s=10.0, total_execution_s=14.0, trial_duration_s=15.0))
-    store.on_trial(_trial(2, "ours", "hand_contact", plans_followed=2, plans_reached=2, grasp_attempts=2, grasp_successes=1,
-                          action_execution_s=12.0, total_execution_s=18.0, trial_duration_s=19.0, hand_contacts=1))
-    store.on_trial(_trial(3, "simple", "timeout", planning_success_rate=0.25))
-    store.on_trial(_trial(3, "simple", "timeout", planning_success_rate=0.5))  # re-sent: replaces
+    _announce(store, *(f"trial-run1-{i}" for i in (1, 2, 3)))
+    assert store.on_trial(_trial(1, "ours", cell=cell, plans_followed=2, plans_reached=1, grasp_attempts=1, grasp_successes=1,
+                                 action_execution_s=10.0, total_execution_s=14.0, trial_duration_s=15.0)) is None
+    assert store.on_trial(_trial(2, "ours", "hand_contact", cell=cell, plans_followed=2, plans_reached=2, grasp_attempts=2,
+                                 grasp_successes=1, action_execution_s=12.0, total_execution_s=18.0, trial_duration_s=19.0,
+                                 hand_contacts=1, contacts_measured=True)) is None
+    assert store.on_trial(_trial(3, "simple", "timeout", cell=cell, planning_success_rate=0.5)) is None
+    # re-sent with other figures: the first record of an id wins (it used to replace), counted
+    assert store.on_trial(_trial(3, "simple", "timeout", cell=cell, planning_success_rate=0.25)) == "conflict"
     r = client.get("/api/trials")
     assert r.status_code == 200
     check(app, "/api/trials", "get", r)
     t = r.json()
-    assert [x["trial_id"] for x in t["trials"]] == ["t1", "t2", "t3"]
+    assert [x["trial_id"] for x in t["trials"]] == ["trial-run1-1", "trial-run1-2", "trial-run1-3"]
+    assert t["refused"] == {"conflict": 1} and t["persisted"] is False
     rows = {row["method"]: row for row in t["table"]}
     assert list(rows) == ["ours", "simple", "handpose"]
     ours = rows["ours"]

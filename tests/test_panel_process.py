@@ -128,14 +128,17 @@ def test_stops_within_2_s_with_a_stream_open(system):
     stop.set()
 
 
-def test_generated_token_is_printed(cell):
+def test_generated_token_is_stored_not_printed(cell, tmp_path):
     port, http_port = free_port(), free_port()
-    p = start_service("panel", cell, port, [], capture=True, HANDOVER_PANEL__PORT=str(http_port))
+    p = start_service("panel", cell, port, [], capture=True, HANDOVER_PANEL__PORT=str(http_port),
+                      HANDOVER_CACHE_DIR=str(tmp_path))
     try:
         line = p.stdout.readline()
-        assert line.startswith("panel token (HANDOVER_PANEL__TOKEN): ")
-        token = line.strip().rsplit(" ", 1)[1]
+        assert line.startswith("panel token "), line
+        token_file = tmp_path / "runs" / f"panel-{cell}.token"
+        token = token_file.read_text().strip()
         assert len(token) >= 24
+        assert token not in line and str(token_file) in line
         assert wait_for(lambda: _get(f"http://127.0.0.1:{http_port}/healthz") == 200, 30, 0.2)
         url = f"http://127.0.0.1:{http_port}/api/control"
         assert httpx.post(url, json={"action": "pause"}).status_code == 401

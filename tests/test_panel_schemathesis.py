@@ -28,7 +28,7 @@ TOKEN = "schemathesis-token"
 def panel_app():
     cell = "s" + uuid.uuid4().hex[:8]
     port = free_port()
-    settings = loopback_settings(listen=port, cell=cell, panel=PanelSettings(required=["classifier"]))
+    settings = loopback_settings(listen=port, cell=cell, panel=PanelSettings(required=["classifier"], allowed_hosts=["testserver"]))
     bus = Bus(settings, "panel")
     health = HealthMonitor(bus)
     bus.declare_alive()

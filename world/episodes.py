@@ -245,15 +245,11 @@ def generator_version() -> str:
 
 
 def cache_dir() -> Path:
-    """Where generated feeds go: ``HANDOVER_CACHE_DIR``, else ``$XDG_CACHE_HOME/handover``."""
-    import os
-
+    """Where generated feeds go: ``HANDOVER_CACHE_DIR``, else ``$XDG_CACHE_HOME/handover``
+    (``Settings.cache_root``)."""
     from handover.shared.settings import Settings
 
-    configured = Settings().cache_dir
-    if configured is not None:
-        return Path(configured)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "handover"
+    return Settings().cache_root()
 
 
 def cached_feed(name: str, seed: int = 0, side: str = "right", duration: float | None = None, start: float = 0.0, progress=None) -> Path:

@@ -155,6 +155,12 @@ class MethodRow(Out):
 class Trials(Out):
     trials: list[TrialRecord] = Field(description="finished trials, oldest first")
     table: list[MethodRow] = Field(description="Table I per method (ours, simple, handpose)")
+    refused: dict[str, int] = Field(
+        default_factory=dict,
+        description="trial records not (newly) stored since the panel started, per reason: cell, invalid, unannounced, "
+        "duplicate, conflict (the first record of an id wins), full, rate; unsaved: shown but not written to disk",
+    )
+    persisted: bool = Field(default=False, description="the trials are kept in the panel's SQLite file (panel.trials_db)")
 
 
 # -- control ----------------------------------------------------------------------------------

@@ -16,8 +16,15 @@ Why the panel mirrors the robot and the operator into telemetry. It already hear
 TaskerState for the page, so with telemetry on it draws the robot from its URDF at the state's
 joints and logs each operator change: the recording shows them whatever the other services log.
 
-Token. ``panel.token`` when set; else one is generated and printed (stdout and the log), since
-the person at the page needs it to press a button.
+Token. ``panel.token`` when set; else one is generated for the run and written to
+``panel.token_file`` (default ``<cache_dir>/runs/panel-<cell>.token``, mode 600), since the
+person at the page needs it to press a button. Only its first characters and the file's path are
+printed and logged (``auth.announce``): the whole token never appears in start-up output.
+
+Trials. The shell opens the SQLite ledger (``ledger.open_ledger``; in memory, said in the
+heartbeat, when the file cannot be used) and hands it to the store, which loads it: a restarted
+panel shows the same Table I. Records are taken only from the tasker's ``trial`` topic, through
+the store's intake (``intake.py``: validation, announcement, rate and total caps, counted).
 """
 
 from __future__ import annotations
@@ -28,7 +35,8 @@ import threading
 import uvicorn
 
 from handover.services.panel.app import create_app
-from handover.services.panel.auth import new_token
+from handover.services.panel.auth import announce, new_token, store_token
+from handover.services.panel.ledger import open_ledger, runs_dir
 from handover.services.panel.outbox import BusOutbox
 from handover.services.panel.store import PanelStore
 from handover.shared import topics
@@ -40,13 +48,10 @@ NAME = "panel"
 log = logging.getLogger("handover.panel")
 
 
-def setup(ctx: ServiceContext):
-    cfg = ctx.settings.panel
-    telemetry = open_telemetry(ctx.settings, NAME)
-    telemetry.robot_model()
-    health = HealthMonitor(ctx.bus)
-    store = PanelStore(ctx.settings, health, telemetry)
-    bus = ctx.bus
+def wire(bus, store: PanelStore) -> None:
+    """Feed ``store`` from ``bus``. Trial records come in on the tasker's ``trial`` topic only,
+    and the trials they name are announced on the tasker's ``tasker/state``: this is the one
+    way a record reaches the store (the API tests wire their store the same way)."""
     bus.subscribe(topics.STATUS, store.on_status)
     bus.watch_alive(store.on_alive)
     bus.subscribe(topics.GRASP, store.on_grasp)
@@ -55,13 +60,33 @@ def setup(ctx: ServiceContext):
     bus.subscribe(topics.TRIAL, store.on_trial)
     bus.subscribe(topics.CONTROL, store.on_control)
 
-    token = cfg.token
-    if not token:
+
+def setup(ctx: ServiceContext):
+    cfg = ctx.settings.panel
+    telemetry = open_telemetry(ctx.settings, NAME)
+    telemetry.robot_model()
+    health = HealthMonitor(ctx.bus)
+    ledger = open_ledger(ctx.settings)
+    store = PanelStore(ctx.settings, health, telemetry, ledger=ledger)
+    if ledger.persistent:
+        log.info("trials kept in %s (%d loaded)", ledger.path, len(store.trials().trials))
+    wire(ctx.bus, store)
+
+    token, path, problem = cfg.token, None, None
+    generated = not token
+    if generated:
         token = new_token()
-        print(f"panel token (HANDOVER_PANEL__TOKEN): {token}", flush=True)
-        log.warning("no panel.token set: generated one for this run: %s", token)
+        path = cfg.token_file or runs_dir(ctx.settings) / f"panel-{ctx.settings.cell}.token"
+        try:
+            store_token(token, path)
+        except OSError as exc:
+            problem = f"{type(exc).__name__}: {exc}"
+    line = announce(token, generated, path, problem)
+    print(line, flush=True)
+    if generated:
+        log.warning("%s", line)
     shutdown = threading.Event()
-    app = create_app(store, BusOutbox(bus, health), token, shutdown)
+    app = create_app(store, BusOutbox(ctx.bus, health), token, shutdown)
     server = uvicorn.Server(uvicorn.Config(
         app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False, lifespan="off",
         timeout_graceful_shutdown=1, timeout_keep_alive=5,
@@ -84,6 +109,8 @@ def setup(ctx: ServiceContext):
         "http": "up" if server.started else "down",
         "version": store.version,
         "trials": store.trials_version,
+        "trials_db": ledger.path if ledger.problem is None else f"memory ({ledger.problem})"[:200],
+        "trials_refused": sum(v for k, v in store.intake.refused.items() if k != "duplicate"),
         "telemetry": ctx.settings.telemetry.sink,
     }
 
@@ -95,6 +122,7 @@ def setup(ctx: ServiceContext):
         server.should_exit = True
         web.join(timeout=1.5)
         telemetry.close()
+        ledger.close()
 
     return loop
 

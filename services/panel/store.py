@@ -6,16 +6,25 @@ the latest of each plus the operator timeline and the finished trials, under one
 version number that moves on every change (what the event stream watches). Liveliness and
 heartbeats stay with the health monitor (:class:`HealthSource`), which the store reads when it
 builds a document. :func:`aggregate` turns finished trials into the paper's Table I.
+
+Finished trials live in a :class:`~handover.services.panel.ledger.TrialLedger` (SQLite; the
+shell hands in the configured file, tests and bare stores get one in memory) and are loaded
+from it at construction, so a restarted panel shows the same Table I. Which records are taken
+is :class:`~handover.services.panel.intake.TrialIntake`'s decision: the first of an id wins,
+floods are capped, and every refusal is counted by reason.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Iterable
 from typing import Protocol
 
+from handover.services.panel.intake import TrialIntake
+from handover.services.panel.ledger import TrialLedger
 from handover.services.panel.models import (
     CONFIG_SECTIONS,
     METHODS,
@@ -37,6 +46,11 @@ from handover.shared.messages import Control, GraspEstimate, RobotState, Service
 from handover.shared.settings import Settings
 from handover.shared.taxonomy import GRASP_CLASSES
 from handover.shared.telemetry import CLASS_COLORS, Telemetry
+
+log = logging.getLogger("handover.panel")
+ANNOUNCED_KEPT = 256
+"""Trial ids named by TaskerStates that are remembered (the tasker names one at a time; the bound
+keeps forged states from growing the panel without end)."""
 
 
 class HealthSource(Protocol):
@@ -91,7 +105,8 @@ def aggregate(trials: Iterable[TrialRecord]) -> list[MethodRow]:
 class PanelStore:
     """The latest of everything the panel hears. Thread-safe: Zenoh threads write, HTTP reads."""
 
-    def __init__(self, settings: Settings, health: HealthSource, telemetry: Telemetry | None = None):
+    def __init__(self, settings: Settings, health: HealthSource, telemetry: Telemetry | None = None,
+                 ledger: TrialLedger | None = None, intake: TrialIntake | None = None):
         self.settings = settings
         self.cfg = settings.panel
         self.health = health
@@ -102,9 +117,17 @@ class PanelStore:
         self._latest_grasp: GraspEstimate | None = None
         self._tasker: TaskerState | None = None
         self._timeline: deque[OperatorChange] = deque(maxlen=self.cfg.timeline_length)
-        self._trial_first: dict[str, int] = {}
+        self._trial_first: OrderedDict[str, int] = OrderedDict()
         self._robot: RobotState | None = None
+        self.ledger = ledger or TrialLedger()
+        self.intake = intake or TrialIntake(self.cfg, settings.cell)
         self._trials: dict[str, TrialRecord] = {}
+        records, problems = self.ledger.load()
+        for t in records:
+            self._trials.setdefault(t.trial_id, t)
+        for line in problems:
+            log.warning("trial ledger %s: skipped %s", self.ledger.path, line)
+        self.unreadable = len(problems)
         self.trials_version = 0
         self.config = ConfigValues(**{
             name: model.model_validate(getattr(settings, name).model_dump(include=set(model.model_fields)))
@@ -138,6 +161,10 @@ class PanelStore:
                 self._timeline.append(OperatorChange(stamp_ns=s.stamp_ns, tick=s.tick, operator=s.operator, note=s.note))
             if s.trial_id and s.trial_id not in self._trial_first:
                 self._trial_first[s.trial_id] = s.stamp_ns
+                while len(self._trial_first) > ANNOUNCED_KEPT:
+                    self._trial_first.popitem(last=False)
+            elif s.trial_id:
+                self._trial_first.move_to_end(s.trial_id)  # the running trial stays among the kept
             self._tasker = s
             self._bump()
         self.telemetry.operator(s)
@@ -148,15 +175,38 @@ class PanelStore:
             self._bump()
         self.telemetry.robot_state(r)
 
-    def on_trial(self, t: TrialRecord) -> None:
+    def announced(self, trial_id: str) -> bool:
+        """Whether a TaskerState named ``trial_id`` (among the last :data:`ANNOUNCED_KEPT`)."""
         with self._lock:
-            self._trials.pop(t.trial_id, None)  # a re-sent record replaces, and moves to the end
-            self._trials[t.trial_id] = t
-            while len(self._trials) > self.cfg.trials_kept:
-                self._trials.pop(next(iter(self._trials)))
-            self.trials_version += 1
-            self._bump()
+            return trial_id in self._trial_first
+
+    def on_trial(self, t: TrialRecord) -> str | None:
+        """Take a finished trial from the tasker's topic; None when stored, else the counted reason."""
+        with self._lock:
+            why = self.intake.admit(t, t.trial_id in self._trial_first, self._trials.get(t.trial_id), len(self._trials))
+            if why is None:
+                try:
+                    added = self.ledger.add(t, time.time_ns())
+                except Exception as exc:  # a full disk must not cost the record its place in Table I
+                    added, unsaved = "stored", ("unsaved", f"{type(exc).__name__}: {exc}")
+                else:
+                    unsaved = None
+                if added != "stored":  # another writer of the file had it: the file's record wins
+                    why = (added, f"{t.trial_id} is in {self.ledger.path} already")
+                else:
+                    self._trials[t.trial_id] = t
+                    self.trials_version += 1
+                    self._bump()
+                    why = unsaved
+            first = why is not None and self.intake.count(*why)
+        if why is not None and first:
+            log.warning("trial record %r %s (%s): %s; later ones of this reason are only counted", t.trial_id[:80],
+                        "shown but not saved" if why[0] == "unsaved" else "refused", why[0], why[1])
+        if why is not None:
+            if why[0] != "unsaved":
+                return why[0]
         self.telemetry.trial(t)
+        return None
 
     def on_control(self, c: Control) -> None:
         self.telemetry.control(c)
@@ -205,7 +255,8 @@ class PanelStore:
     def trials(self) -> Trials:
         with self._lock:
             records = list(self._trials.values())
-        return Trials(trials=records, table=aggregate(records))
+            refused = {k: v for k, v in self.intake.refused.items() if v}
+        return Trials(trials=records, table=aggregate(records), refused=refused, persisted=self.ledger.persistent)
 
     def readiness(self, bus_up: bool) -> Readiness:
         alive = self.health.alive()

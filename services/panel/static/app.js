@@ -22,6 +22,19 @@ function hue(name) { let h = 0; for (const ch of name) h = (h * 31 + ch.charCode
   if (m) { localStorage.setItem("handover-token", decodeURIComponent(m[1])); history.replaceState(null, "", location.pathname); }
 })();
 
+// A panel beyond loopback wants the token for reads too; the event stream cannot send a header,
+// so the token also goes in a cookie the panel accepts for reads only (never for a write).
+function keepToken(token) {
+  localStorage.setItem("handover-token", token);
+  document.cookie = `handover_token=${encodeURIComponent(token)}; path=/api; SameSite=Strict`;
+}
+async function read(path) {
+  const token = localStorage.getItem("handover-token") || "";
+  const r = await fetch(path, token ? { headers: { Authorization: `Bearer ${token}` } } : {});
+  if (r.status === 401) throw new Error("reading needs the token: enter it above and reload");
+  return r.json();
+}
+
 function renderServices(s) {
   const body = $("services").tBodies[0];
   body.replaceChildren(...s.services.map((h) => el("tr", { "data-service": h.service },
@@ -106,7 +119,7 @@ function renderStatus(s) {
 
 async function send(action) {
   const token = $("token").value.trim();
-  localStorage.setItem("handover-token", token);
+  keepToken(token);
   const body = { action };
   if (action === "set_method" || action === "start") body.method = $("method").value;
   const out = $("control-result");
@@ -132,9 +145,11 @@ function connect() {
 
 window.addEventListener("DOMContentLoaded", async () => {
   $("token").value = localStorage.getItem("handover-token") || "";
+  keepToken($("token").value);
+  $("token").addEventListener("change", () => keepToken($("token").value.trim()));
   document.querySelectorAll("button[data-action]").forEach((b) => b.addEventListener("click", () => send(b.dataset.action)));
   try {
-    const [s, t] = await Promise.all([fetch("/api/status").then((r) => r.json()), fetch("/api/trials").then((r) => r.json())]);
+    const [s, t] = await Promise.all([read("/api/status"), read("/api/trials")]);
     renderStatus(s); renderTrials(t);
   } catch (err) { $("feed").textContent = `panel unreachable: ${err}`; }
   connect();
