@@ -41,7 +41,11 @@ def bench(
     if mbm is not None:
         if not mbm.is_dir():
             raise typer.BadParameter(f"{mbm}: no such directory", param_hint="--mbm")
-        result = b.run_mbm(mbm, time_limit, progress=progress)
+        try:
+            result = b.run_mbm(mbm, time_limit, progress=progress)
+        except ValueError as exc:  # no problem pairs under the folder: a usage error, not a traceback
+            bar.close()
+            raise typer.BadParameter(" ".join(str(exc).split()), param_hint="--mbm") from None
     else:
         result = b.run_handover(n, seed, progress=progress)
     bar.close()

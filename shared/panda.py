@@ -344,11 +344,15 @@ def _capsule_pose(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def obstacle_shapes(
-    spheres: Sequence[Sphere] = (), capsules: Sequence[Capsule] = (), boxes: Sequence[Box] = ()
+    spheres: Sequence[Sphere] = (), capsules: Sequence[Capsule] = (), boxes: Sequence[Box] = (),
+    cylinders: Sequence[tuple] = (),
 ) -> list[tuple[str, coal.CollisionGeometry, np.ndarray]]:
     """Validate primitives and turn them into (name, coal shape, 4x4 pose) in `panda_link0`.
 
-    Names are "sphere[i]", "capsule[i]", "box[i]", so errors and results point at the input."""
+    Names are "sphere[i]", "capsule[i]", "box[i]", "cylinder[i]", so errors and results point at
+    the input. A cylinder is (pose 4x4 of its centre, radius, full length) along the pose's z, as
+    shape_msgs/SolidPrimitive's: a true cylinder, since the capsule of the same axis would close
+    a radius beyond each flat end (paths beside a can)."""
     out = []
     for i, item in enumerate(spheres):
         try:
@@ -379,6 +383,14 @@ def obstacle_shapes(
         if np.any(s <= 0):
             raise ValueError(f"box[{i}] size must be positive, got {s.tolist()}")
         out.append((f"box[{i}]", coal.Box(*s), T))
+    for i, item in enumerate(cylinders):
+        try:
+            pose, radius, length = item
+        except (TypeError, ValueError):
+            raise ValueError(f"cylinder[{i}] must be (pose 4x4, radius, length), got {item!r}") from None
+        T = _pose(pose, f"cylinder[{i}] pose")
+        cyl = coal.Cylinder(_positive(radius, f"cylinder[{i}] radius"), _positive(length, f"cylinder[{i}] length"))
+        out.append((f"cylinder[{i}]", cyl, T))
     return out
 
 
@@ -400,12 +412,13 @@ class CollisionScene:
         capsules: Sequence[Capsule] = (),
         boxes: Sequence[Box] = (),
         include_self: bool = True,
+        cylinders: Sequence[tuple] = (),
     ):
         panda = load_panda()
         self._model = panda.full_model
-        shapes = obstacle_shapes(spheres, capsules, boxes)
+        shapes = obstacle_shapes(spheres, capsules, boxes, cylinders)
         self.names: tuple[str, ...] = tuple(name for name, _, _ in shapes)
-        """Obstacle names, spheres then capsules then boxes: sphere[i], capsule[i], box[i]."""
+        """Obstacle names, spheres, capsules, boxes then cylinders: sphere[i], capsule[i], box[i], cylinder[i]."""
         geom = panda.collision_model.copy()
         if not include_self:
             geom.removeAllCollisionPairs()

@@ -1,4 +1,5 @@
-"""MoveIt YAML: round trip, a hand-written MBM-format problem loads and solves, MBM bench."""
+"""MoveIt YAML: round trip, a hand-written MBM-format problem loads and solves, MBM bench;
+cylinders are checked as cylinders (not as the capsules that contain them)."""
 
 import numpy as np
 import pytest
@@ -6,9 +7,14 @@ import yaml
 
 from handover.services.planner import moveit
 from handover.services.planner.bench import run_mbm
+from handover.services.planner.core import Planner
+from handover.services.planner.geometry import rot_x
 from handover.services.planner.mbm import generate, generate_problem
 from handover.services.planner.rrt import plan, segment_free
 from handover.services.planner.scene import to_primitives
+from handover.shared.geometry import matrix_pose
+from handover.shared.messages import Capsule, Cylinder, PlanRequest
+from handover.shared.panda import Q_HOME, tcp_pose
 
 HAND_WRITTEN_SCENE = """
 name: wall
@@ -124,3 +130,70 @@ def test_short_mbm_bench_runs(tmp_path):
     assert out["overall"]["success_rate"] >= 0.75
     for s in out["sets"].values():
         assert s["p50_ms"] is None or s["p50_ms"] <= s["p95_ms"] <= s["max_ms"]
+
+
+# -- cylinders ---------------------------------------------------------------------------------
+
+RADIUS, LENGTH, GAP = 0.05, 0.2, 0.02
+"""A can 5 cm in radius, 20 cm long, its flat end 2 cm from the arm: inside the 5 cm cap the
+capsule of the same axis would add."""
+
+
+def _can_beside_the_hand(R: np.ndarray) -> moveit.Primitive:
+    """A cylinder primitive, axis R's z, whose flat end (the +z one) is GAP from the arm at
+    Q_HOME: placed on the line through the TCP, then slid along its axis until the signed
+    distance is GAP (the flat face is the nearest feature, so sliding changes it one for one)."""
+    axis = R[:, 2]
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = tcp_pose(Q_HOME)[:3, 3] - axis * (LENGTH / 2 + 0.3)
+    prim = moveit.Primitive("can", moveit.CYLINDER, (LENGTH, RADIUS), T)
+    for _ in range(3):
+        d = to_primitives(moveit.to_obstacles([prim])).scene().min_distance(Q_HOME)
+        prim.pose[:3, 3] += axis * (d - GAP)
+    return prim
+
+
+def _capsule_of(prim: moveit.Primitive) -> Capsule:
+    """What the old importer made of a cylinder: the capsule of the same axis and radius."""
+    h, r = prim.dimensions
+    c, axis = prim.pose[:3, 3], prim.pose[:3, 2] * (h / 2)
+    return Capsule(name=prim.object_id, a=tuple(c - axis), b=tuple(c + axis), radius=r)
+
+
+@pytest.mark.parametrize("R", [np.eye(3), rot_x(np.pi / 2)[:3, :3]], ids=["upright below the hand", "lying beside the fingers"])
+def test_an_arm_beside_a_cylinders_flat_end_is_free(R):
+    can = _can_beside_the_hand(R)
+    [ob] = moveit.to_obstacles([can])
+    assert isinstance(ob, Cylinder) and (ob.length, ob.radius) == (LENGTH, RADIUS)
+    scene = to_primitives([ob]).scene()
+    assert scene.names == ("cylinder[0]",)
+    assert scene.min_distance(Q_HOME) == pytest.approx(GAP, abs=1e-4)
+    assert not scene.collides(Q_HOME)
+    old = to_primitives([_capsule_of(can)]).scene()
+    assert old.collides(Q_HOME), "the capsule's cap reaches the arm: the test must tell the two apart"
+    # the gripper-alone pre-check sees the cylinder too, and padding grows its ends
+    T_tcp = tcp_pose(Q_HOME)
+    assert not to_primitives([ob]).gripper_check().touches(T_tcp, 0.08)
+    assert to_primitives([_capsule_of(can)]).gripper_check().touches(T_tcp, 0.08)
+    assert to_primitives([ob], padding=GAP + 0.01).scene().collides(Q_HOME)
+
+
+def test_a_cylinder_obstacle_travels_in_a_plan_request_and_is_planned_around():
+    can = _can_beside_the_hand(np.eye(3))
+    [ob] = moveit.to_obstacles([can])
+    turned = Q_HOME.copy()
+    turned[0] = -1.2
+    req = PlanRequest(stamp_ns=1, request_id="c", kind="joint", q_start=tuple(Q_HOME), q_goal=tuple(turned), obstacles=[ob])
+    back = PlanRequest.model_validate_json(req.model_dump_json())
+    assert isinstance(back.obstacles[0], Cylinder) and back.obstacles[0] == ob
+    res = Planner().plan(back)
+    assert res.ok, res.error
+
+
+def test_cylinder_pose_round_trips_through_the_message():
+    T = rot_x(0.4)
+    T[:3, 3] = (0.5, -0.2, 0.3)
+    [ob] = moveit.to_obstacles([moveit.Primitive("can", moveit.CYLINDER, (0.3, 0.04), T)])
+    np.testing.assert_allclose(to_primitives([ob]).cylinders[0][0], T, atol=1e-12)
+    np.testing.assert_allclose(matrix_pose(T).position, ob.pose.position)

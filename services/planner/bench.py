@@ -8,7 +8,12 @@ progress bar and return one JSON-able dict. Times are wall-clock on one thread.
 - ``run_mbm``: every sceneNNNN.yaml / requestNNNN.yaml pair of every sub-folder (one problem
   set each) solved with RRT-Connect within ``time_limit_s``; per set the success rate and the
   solve-time percentiles (parse and scene build excluded, simplification included), and the
-  fraction solved by the straight segment alone.
+  fraction solved by the straight segment alone. A pair whose scene or request is refused
+  (malformed YAML, meshes, planes, cones, ...: see moveit.py) is skipped, never a traceback:
+  one line per skipped pair (``skipped PATH: reason``) goes to ``report`` (stderr by default)
+  as it is met, the result lists the same lines under ``refused`` and counts them per set and
+  overall, and the success rate is over the pairs that imported (the count says how many did
+  not).
 - ``run_handover``: ``n`` generated handover scenes (handover.services.planner.handover_scenes), the
   five holding classes in turn, each a full grasp PlanRequest through ``Planner.plan``:
   feasible goals + approach + RRT-Connect to the standoff + time parameterization; p50/p95/
@@ -19,6 +24,7 @@ progress bar and return one JSON-able dict. Times are wall-clock on one thread.
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -36,6 +42,32 @@ from handover.shared.settings import PlannerSettings
 from handover.shared.taxonomy import HOLDING_CLASSES
 
 Progress = Callable[[int, int], None] | None
+Report = Callable[[str], None] | None
+
+
+def _stderr(line: str) -> None:
+    """A skipped-pair line on stderr, above the CLI's progress bar rather than through it."""
+    from tqdm import tqdm
+
+    tqdm.write(line, file=sys.stderr)
+
+
+def _load_pair(sp: Path, rp: Path):
+    """(collision scene, joint problem) of a pair, or (None, the one-line reason it is refused,
+    starting with the file it is about)."""
+    try:
+        prims = moveit.load_scene(sp)
+        try:
+            scene = to_primitives(moveit.to_obstacles(prims)).scene()
+        except ValueError as exc:  # named the object, not the file: the file is the scene's
+            raise ValueError(f"{sp}: {exc}") from None
+        return (scene, moveit.load_request(rp)), None
+    except ValueError as exc:
+        return None, " ".join(str(exc).split())
+
+
+def _rate(solved: int, problems: int) -> float | None:
+    return round(solved / problems, 4) if problems else None
 
 
 def _percentiles(values_s: list[float]) -> dict[str, float | None]:
@@ -47,9 +79,12 @@ def _percentiles(values_s: list[float]) -> dict[str, float | None]:
 
 
 def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: float = DEFAULT_RESOLUTION_M,
-            progress: Progress = None) -> dict:
+            progress: Progress = None, report: Report = None) -> dict:
     """Solve every problem pair under ``directory`` (one sub-folder per set, or the folder
-    itself when it holds pairs). Returns per-set and overall success and time percentiles."""
+    itself when it holds pairs). Returns per-set and overall success and time percentiles.
+    Refused pairs are skipped and reported (see the module docstring); a directory without
+    pairs is a ValueError."""
+    report = report or _stderr
     root = Path(directory)
     if not root.is_dir():
         raise ValueError(f"{root} is not a directory")
@@ -60,12 +95,20 @@ def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: floa
     if not sets:
         raise ValueError(f"no sceneNNNN.yaml / requestNNNN.yaml pairs under {root}")
     total = sum(len(v) for v in sets.values())
-    done, out, all_times, all_ok = 0, {}, [], 0
+    done, out, all_times, all_ok, refused = 0, {}, [], 0, []
     for name, pairs in sets.items():
-        times, ok, direct, failures = [], 0, 0, Counter()
+        times, ok, direct, failures, skipped = [], 0, 0, Counter(), 0
         for sp, rp in pairs:
-            scene = to_primitives(moveit.to_obstacles(moveit.load_scene(sp))).scene()
-            problem = moveit.load_request(rp)
+            loaded, reason = _load_pair(sp, rp)
+            done += 1
+            if loaded is None:
+                skipped += 1
+                refused.append(f"skipped {reason}")
+                report(refused[-1])
+                if progress:
+                    progress(done, total)
+                continue
+            scene, problem = loaded
             t0 = time.perf_counter()
             res = plan(scene, problem.start, problem.goal, time_limit_s, resolution_m, simplify_s=0.05)
             dt = time.perf_counter() - t0
@@ -75,16 +118,20 @@ def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: floa
                 direct += res.direct
             else:
                 failures[res.reason.split(" (")[0] if not res.ok else "over the time limit"] += 1
-            done += 1
             if progress:
                 progress(done, total)
         all_times += times
         all_ok += ok
-        out[name] = {"problems": len(pairs), "solved": ok, "success_rate": round(ok / len(pairs), 4),
+        n = len(pairs) - skipped
+        out[name] = {"problems": n, "refused": skipped, "solved": ok, "success_rate": _rate(ok, n),
                      "straight_line": direct, **_percentiles(times), "failures": dict(failures)}
+    n = total - len(refused)
+    if refused:
+        report(f"skipped {len(refused)} of {total} problem pairs (refused files, one line each above)")
     return {"time_limit_s": time_limit_s, "resolution_m": resolution_m, "sets": out,
-            "overall": {"problems": total, "solved": all_ok, "success_rate": round(all_ok / total, 4),
-                        **_percentiles(all_times)}}
+            "overall": {"problems": n, "refused": len(refused), "solved": all_ok, "success_rate": _rate(all_ok, n),
+                        **_percentiles(all_times)},
+            "refused": refused}
 
 
 def collision_rate(n: int = 20000, seed: int = 0) -> dict:
@@ -143,5 +190,8 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit", type=float, default=1.0)
     a = ap.parse_args()
-    result = run_mbm(a.mbm, a.time_limit) if a.mbm else run_handover(a.n, a.seed)
+    try:
+        result = run_mbm(a.mbm, a.time_limit) if a.mbm else run_handover(a.n, a.seed)
+    except ValueError as exc:  # bad input: one line, no traceback
+        sys.exit(f"planner bench: {' '.join(str(exc).split())}")
     print(json.dumps(result, indent=2))

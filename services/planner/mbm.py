@@ -5,7 +5,10 @@ scene (the whole structure's pose, then each object's placement) and asking IK f
 goal configurations at poses defined relative to the scene's objects, keeping only
 collision-free ones. Its data cannot be downloaded here, so this module generates sets in the
 same spirit and writes them in exactly its layout, ``DIR/<set>/sceneNNNN.yaml`` +
-``requestNNNN.yaml`` (MoveIt PlanningScene and MotionPlanRequest, see moveit.py):
+``requestNNNN.yaml`` (MoveIt PlanningScene and MotionPlanRequest, see moveit.py). The files
+are in MoveIt's spelling (mappings, integer primitive types); MBM's own files (lists, type
+words) read the same, so its published Panda sets run through the same bench. Cans are
+checked as true cylinders here, as in the bench. The sets:
 
 - ``table_pick``: a table in front of the robot with 4-7 cans (cylinders); the goal is a
   pre-grasp beside a random can, the start a perturbed ready pose.

@@ -5,17 +5,25 @@ The format is what MoveIt's ``moveit_msgs`` serialise to YAML and what MotionBen
 
 - PlanningScene: ``world.collision_objects``, each with ``id``, ``header.frame_id``, an
   optional object ``pose`` (MoveIt >= 1.1: the primitives' poses are relative to it),
-  ``primitives`` (``type`` 1 BOX [x, y, z], 2 SPHERE [r], 3 CYLINDER [height, r], 4 CONE)
-  and ``primitive_poses``; ``fixed_frame_transforms`` may name frames other than the robot's.
+  ``primitives`` (``type`` BOX [x, y, z], SPHERE [r], CYLINDER [height, r], CONE) and
+  ``primitive_poses``; ``fixed_frame_transforms`` may name frames other than the robot's.
 - MotionPlanRequest: ``group_name`` (panda_arm), ``start_state.joint_state`` (names and
   positions; the fingers may be listed too) and ``goal_constraints[0].joint_constraints``.
 
+Two spellings of the same messages are read, because both are what the files hold:
+MoveIt's own (rosmsg) YAML writes points and quaternions as mappings (``position: {x:, y:,
+z:}``) and primitive types as integers (shape_msgs/SolidPrimitive: BOX=1, SPHERE=2,
+CYLINDER=3, CONE=4); MotionBenchMaker writes them through robowflex as lists (``position:
+[x, y, z]``, ``orientation: [x, y, z, w]``), types and operations as words (``type: box``,
+case-insensitive), and leaves out headers in the ``world`` frame. This module writes
+MoveIt's spelling.
+
 Reading gives :class:`Primitive` records (exact: the round trip is lossless) and
-:func:`to_obstacles` turns them into the planner's obstacles. The Panda's CollisionScene
-takes spheres, capsules and boxes, so a cylinder becomes the capsule with the same axis and
-radius: it contains the cylinder (conservative: a path free of the capsule is free of the
-cylinder; the caps cost clearance only at the cylinder's ends). Cones, meshes and planes are
-refused with a ValueError naming the object.
+:func:`to_obstacles` turns them into the planner's obstacles, a cylinder as a true
+:class:`~handover.shared.messages.Cylinder`. What the planner cannot take is refused with a
+ValueError of one line naming the file, the object (its id) and the reason: cones, meshes,
+planes, operations other than ADD, unknown frames, malformed YAML or values. A file is never
+imported in part.
 """
 
 from __future__ import annotations
@@ -27,18 +35,26 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from handover.shared.geometry import quat_matrix
-from handover.shared.geometry import quat_xyzw
-from handover.shared.messages import Box, Capsule, Obstacle, Sphere
+from handover.shared.geometry import matrix_pose, quat_matrix, quat_xyzw
+from handover.shared.messages import Box, Cylinder, Obstacle, Sphere
 from handover.shared.panda import ARM_JOINTS, BASE_LINK
 
 BOX, SPHERE, CYLINDER, CONE = 1, 2, 3, 4
 """shape_msgs/SolidPrimitive types."""
 TYPE_NAMES = {BOX: "box", SPHERE: "sphere", CYLINDER: "cylinder", CONE: "cone"}
+"""The words MotionBenchMaker (robowflex) writes for the types."""
 DIMENSIONS = {BOX: 3, SPHERE: 1, CYLINDER: 2}
+"""Dimensions of the types the planner takes (a cone has none here: it is refused)."""
+ADD = 0
+OPERATIONS = {"add": 0, "remove": 1, "append": 2, "move": 3}
+"""moveit_msgs/CollisionObject operations, as robowflex spells them."""
 GROUP = "panda_arm"
 ROOT_FRAMES = (BASE_LINK, "world", "")
-"""Frames taken as panda_link0 (the Panda's virtual joint fixes link0 at the world origin)."""
+"""Frames taken as panda_link0 (the Panda's virtual joint fixes link0 at the world origin;
+robowflex leaves the header out for ``world``)."""
+ROOT_TOLERANCE = 1e-6
+"""How far from identity a transform between two root frames may be (m, and quaternion
+components) before the file is refused: link0 must be at the world origin."""
 JOINT_TOLERANCE = 1e-3
 """tolerance_above / below written into joint constraints (rad)."""
 
@@ -63,86 +79,199 @@ class JointProblem:
     group: str = GROUP
 
 
-# -- reading ---------------------------------------------------------------------------------
+# -- reading: typed access to loaded YAML, each failure one line naming where ----------------
 
 
-def _pose(d, where: str) -> np.ndarray:
-    if d is None:
-        return np.eye(4)
+def _show(x) -> str:
+    """A value for an error message: one line, at most 60 characters."""
+    s = " ".join(repr(x).split())
+    return s if len(s) <= 60 else s[:57] + "..."
+
+
+def _mapping(x, where: str) -> dict:
+    if x is None:
+        return {}
+    if not isinstance(x, dict):
+        raise ValueError(f"{where}: expected a mapping, got {_show(x)}")
+    return x
+
+
+def _sequence(x, where: str) -> list:
+    if x is None:
+        return []
+    if not isinstance(x, (list, tuple)):
+        raise ValueError(f"{where}: expected a list, got {_show(x)}")
+    return list(x)
+
+
+def _number(x, where: str) -> float:
+    """A finite float. Strings are numbers too: PyYAML (YAML 1.1) reads ``1e-05``, which C++
+    writers emit, as a string."""
+    if isinstance(x, bool) or not isinstance(x, (int, float, str)):
+        raise ValueError(f"{where}: expected a number, got {_show(x)}")
     try:
-        p, o = d.get("position", {}) or {}, d.get("orientation", {}) or {}
-        T = np.eye(4)
-        T[:3, 3] = [float(p.get(k, 0.0)) for k in "xyz"]
-        T[:3, :3] = quat_matrix([float(o.get(k, 0.0)) for k in "xyz"] + [float(o.get("w", 1.0))])
-    except (AttributeError, TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: bad pose {d!r} ({exc})") from None
-    if not np.all(np.isfinite(T)):
-        raise ValueError(f"{where}: non-finite pose")
+        v = float(x)
+    except ValueError:
+        raise ValueError(f"{where}: expected a number, got {_show(x)}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{where}: non-finite value {_show(x)}")
+    return v
+
+
+def _vector(x, keys: str, defaults: tuple[float, ...], where: str) -> list[float]:
+    """A point or quaternion in either spelling: a list in ``keys`` order or a mapping of them
+    (missing keys take ``defaults``, as rosmsg fields do)."""
+    if isinstance(x, (list, tuple)):
+        if len(x) != len(keys):
+            raise ValueError(f"{where}: expected {len(keys)} values [{', '.join(keys)}], got {_show(x)}")
+        return [_number(v, f"{where}[{i}]") for i, v in enumerate(x)]
+    d = _mapping(x, where)
+    return [_number(d[k], f"{where}.{k}") if k in d else dv for k, dv in zip(keys, defaults)]
+
+
+def _pose(d, where: str, position: str = "position", orientation: str = "orientation") -> np.ndarray:
+    """4x4 of a geometry_msgs Pose (or Transform, with ``translation`` / ``rotation``)."""
+    m = _mapping(d, where)
+    T = np.eye(4)
+    T[:3, 3] = _vector(m.get(position), "xyz", (0.0, 0.0, 0.0), f"{where}.{position}")
+    q = _vector(m.get(orientation), "xyzw", (0.0, 0.0, 0.0, 1.0), f"{where}.{orientation}")
+    try:
+        T[:3, :3] = quat_matrix(q)
+    except ValueError as exc:
+        raise ValueError(f"{where}.{orientation}: {exc}") from None
     return T
+
+
+def _frame(header, where: str) -> str:
+    frame = _mapping(header, f"{where}.header").get("frame_id") or ""
+    if not isinstance(frame, str):
+        raise ValueError(f"{where}.header.frame_id: expected a name, got {_show(frame)}")
+    return frame.lstrip("/")
 
 
 def _frames(scene: dict) -> dict[str, np.ndarray]:
     """Frame name -> its pose in panda_link0, from fixed_frame_transforms."""
     frames = {name: np.eye(4) for name in ROOT_FRAMES}
-    for i, tf in enumerate(scene.get("fixed_frame_transforms") or []):
-        parent = ((tf.get("header") or {}).get("frame_id") or "").lstrip("/")
-        child = (tf.get("child_frame_id") or "").lstrip("/")
-        t = tf.get("transform") or {}
-        T = _pose({"position": t.get("translation"), "orientation": t.get("rotation")}, f"fixed_frame_transforms[{i}]")
-        if parent in frames and child not in ROOT_FRAMES:
+    for i, tf in enumerate(_sequence(scene.get("fixed_frame_transforms"), "fixed_frame_transforms")):
+        where = f"fixed_frame_transforms[{i}]"
+        tf = _mapping(tf, where)
+        parent = _frame(tf.get("header"), where)
+        child = tf.get("child_frame_id") or ""
+        if not isinstance(child, str):
+            raise ValueError(f"{where}.child_frame_id: expected a name, got {_show(child)}")
+        child = child.lstrip("/")
+        T = _pose(tf.get("transform"), f"{where}.transform", "translation", "rotation")
+        if parent in ROOT_FRAMES and child in ROOT_FRAMES:
+            if not np.allclose(T, np.eye(4), atol=ROOT_TOLERANCE):
+                raise ValueError(f"{where}: {child or 'world'} is not at {parent or 'world'}'s origin "
+                                 f"(the Panda's {BASE_LINK} must be the world origin)")
+        elif parent in frames:
             frames[child] = frames[parent] @ T
     return frames
 
 
+def _operation(op, where: str) -> None:
+    """Only ADD describes a scene; MoveIt's Python writer spells it as a byte, robowflex as a word
+    (and leaves it out)."""
+    if op is None or op in (b"\x00", "\x00") or (isinstance(op, int) and not isinstance(op, bool) and op == ADD):
+        return
+    if isinstance(op, str) and OPERATIONS.get(op.strip().lower()) == ADD:
+        return
+    raise ValueError(f"{where}: only ADD (0) operations describe a scene, got {_show(op)}")
+
+
+def _primitive_type(t, where: str) -> int:
+    """The SolidPrimitive type of an integer or a (case-insensitive) word; a cone is refused."""
+    kind = None
+    if isinstance(t, int) and not isinstance(t, bool):
+        kind = t
+    elif isinstance(t, str):
+        word = t.strip().lower()
+        kind = int(word) if word.isdigit() else next((k for k, n in TYPE_NAMES.items() if n == word), None)
+    if kind == CONE:
+        raise ValueError(f"{where}: cones are not supported (boxes, spheres and cylinders only)")
+    if kind not in DIMENSIONS:
+        raise ValueError(f"{where}: unknown primitive type {_show(t)} (expected box, sphere, cylinder or 1-3)")
+    return kind
+
+
+def _object(obj, k: int, frames: dict[str, np.ndarray]) -> list[Primitive]:
+    """The primitives of collision object ``k``, or a ValueError naming it by its id."""
+    obj = _mapping(obj, f"collision object {k}")
+    oid = obj.get("id")
+    oid = f"object{k}" if oid is None or oid == "" else str(oid)
+    where = f"collision object {oid!r}"
+    _operation(obj.get("operation"), where)
+    for part in ("meshes", "planes"):
+        if _sequence(obj.get(part), f"{where}.{part}"):
+            raise ValueError(f"{where}: {part} are not supported (boxes, spheres and cylinders only)")
+    frame = _frame(obj.get("header"), where)
+    if frame not in frames:
+        raise ValueError(f"{where}: unknown frame {frame!r} (known: {', '.join(sorted(f for f in frames if f))})")
+    T_obj = frames[frame] @ _pose(obj.get("pose"), f"{where}.pose")
+    prims = _sequence(obj.get("primitives"), f"{where}.primitives")
+    poses = _sequence(obj.get("primitive_poses"), f"{where}.primitive_poses")
+    if len(prims) != len(poses):
+        raise ValueError(f"{where}: {len(prims)} primitives but {len(poses)} primitive_poses")
+    out = []
+    for j, (prim, pose) in enumerate(zip(prims, poses)):
+        at = f"{where} primitive {j}"
+        prim = _mapping(prim, at)
+        kind = _primitive_type(prim.get("type"), at)
+        dims = [_number(x, f"{at}.dimensions[{i}]") for i, x in enumerate(_sequence(prim.get("dimensions"), f"{at}.dimensions"))]
+        n = DIMENSIONS[kind]
+        if len(dims) < n or not all(x > 0 for x in dims[:n]):
+            raise ValueError(f"{at}: a {TYPE_NAMES[kind]} needs {n} positive dimensions, got {_show(dims)}")
+        out.append(Primitive(oid, kind, tuple(dims[:n]), T_obj @ _pose(pose, f"{at} pose")))
+    return out
+
+
 def parse_scene(scene: dict) -> list[Primitive]:
-    """The primitives of a PlanningScene mapping (as loaded from YAML)."""
+    """The primitives of a PlanningScene mapping (as loaded from YAML), either spelling."""
+    if scene is None:
+        raise ValueError("empty file (a PlanningScene is a mapping)")
     if not isinstance(scene, dict):
-        raise ValueError("a PlanningScene must be a mapping")
-    world = scene.get("world") or {}
+        raise ValueError(f"a PlanningScene must be a mapping, got {_show(scene)}")
+    world = _mapping(scene.get("world"), "world")
     frames = _frames(scene)
     out = []
-    for k, obj in enumerate(world.get("collision_objects") or []):
-        oid = str(obj.get("id", f"object{k}"))
-        where = f"collision object {oid!r}"
-        if obj.get("operation", 0) not in (0, b"\x00", "\x00"):
-            raise ValueError(f"{where}: only ADD (0) operations describe a scene, got {obj.get('operation')!r}")
-        if obj.get("meshes") or obj.get("planes"):
-            raise ValueError(f"{where}: meshes and planes are not supported (primitives only)")
-        frame = ((obj.get("header") or {}).get("frame_id") or "").lstrip("/")
-        if frame not in frames:
-            raise ValueError(f"{where}: unknown frame {frame!r} (known: {', '.join(sorted(f for f in frames if f))})")
-        T_obj = frames[frame] @ _pose(obj.get("pose"), where)
-        prims, poses = obj.get("primitives") or [], obj.get("primitive_poses") or []
-        if len(prims) != len(poses):
-            raise ValueError(f"{where}: {len(prims)} primitives but {len(poses)} primitive_poses")
-        for j, (prim, pose) in enumerate(zip(prims, poses)):
-            kind = int(prim.get("type", 0))
-            dims = tuple(float(x) for x in prim.get("dimensions") or [])
-            if kind not in DIMENSIONS:
-                raise ValueError(f"{where}: primitive {j} has unsupported type {kind} ({TYPE_NAMES.get(kind, 'unknown')})")
-            if len(dims) < DIMENSIONS[kind] or not all(math.isfinite(x) and x > 0 for x in dims[:DIMENSIONS[kind]]):
-                raise ValueError(f"{where}: primitive {j} ({TYPE_NAMES[kind]}) needs {DIMENSIONS[kind]} positive "
-                                 f"dimensions, got {list(dims)}")
-            out.append(Primitive(oid, kind, dims[:DIMENSIONS[kind]], T_obj @ _pose(pose, f"{where} primitive {j}")))
+    for k, obj in enumerate(_sequence(world.get("collision_objects"), "world.collision_objects")):
+        out += _object(obj, k, frames)
     return out
 
 
 def parse_request(req: dict) -> JointProblem:
     """Start and joint goal of a MotionPlanRequest mapping for group panda_arm."""
+    if req is None:
+        raise ValueError("empty file (a MotionPlanRequest is a mapping)")
     if not isinstance(req, dict):
-        raise ValueError("a MotionPlanRequest must be a mapping")
+        raise ValueError(f"a MotionPlanRequest must be a mapping, got {_show(req)}")
     group = req.get("group_name", GROUP)
     if group != GROUP:
-        raise ValueError(f"group_name {group!r} is not {GROUP!r}")
-    js = ((req.get("start_state") or {}).get("joint_state")) or {}
-    start = _joints(dict(zip(js.get("name") or [], js.get("position") or [])), "start_state.joint_state")
-    goals = req.get("goal_constraints") or []
+        raise ValueError(f"group_name {_show(group)} is not {GROUP!r}")
+    where = "start_state.joint_state"
+    js = _mapping(_mapping(req.get("start_state"), "start_state").get("joint_state"), where)
+    names = _sequence(js.get("name"), f"{where}.name")
+    positions = _sequence(js.get("position"), f"{where}.position")
+    if len(names) != len(positions):
+        raise ValueError(f"{where}: {len(names)} names but {len(positions)} positions")
+    if not all(isinstance(n, str) for n in names):
+        raise ValueError(f"{where}.name: expected joint names, got {_show(names)}")
+    start = _joints(dict(zip(names, positions)), where)
+    goals = _sequence(req.get("goal_constraints"), "goal_constraints")
     if not goals:
         raise ValueError("goal_constraints is empty: a joint goal is needed")
-    jc = goals[0].get("joint_constraints") or []
+    where = "goal_constraints[0].joint_constraints"
+    jc = _sequence(_mapping(goals[0], "goal_constraints[0]").get("joint_constraints"), where)
     if not jc:
         raise ValueError("goal_constraints[0] has no joint_constraints (pose goals are not supported)")
-    goal = _joints({c.get("joint_name"): c.get("position") for c in jc}, "goal_constraints[0].joint_constraints")
+    named = {}
+    for i, c in enumerate(jc):
+        c = _mapping(c, f"{where}[{i}]")
+        if not isinstance(c.get("joint_name"), str):
+            raise ValueError(f"{where}[{i}].joint_name: expected a joint name, got {_show(c.get('joint_name'))}")
+        named[c["joint_name"]] = c.get("position")
+    goal = _joints(named, where)
     return JointProblem(start, goal, group)
 
 
@@ -150,37 +279,53 @@ def _joints(named: dict, where: str) -> np.ndarray:
     missing = [j for j in ARM_JOINTS if j not in named]
     if missing:
         raise ValueError(f"{where}: missing {', '.join(missing)}")
-    q = np.array([float(named[j]) for j in ARM_JOINTS])
-    if not np.all(np.isfinite(q)):
-        raise ValueError(f"{where}: non-finite joint positions")
-    return q
+    return np.array([_number(named[j], f"{where} {j}") for j in ARM_JOINTS])
+
+
+def _load(path: str | Path):
+    """The YAML document of a file; a ValueError of one line (not YAML, unreadable) if none."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return yaml.safe_load(f)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ValueError(f"{path}: not YAML: {exc.problem or exc.context}{at}") from None
+    except (yaml.YAMLError, OSError, UnicodeDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: cannot be read: {' '.join(str(exc).split()) or type(exc).__name__}") from None
 
 
 def load_scene(path: str | Path) -> list[Primitive]:
-    with open(path) as f:
-        return parse_scene(yaml.safe_load(f))
+    """The primitives of a PlanningScene file; a ValueError ``path: object: reason`` if refused."""
+    data = _load(path)
+    try:
+        return parse_scene(data)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def load_request(path: str | Path) -> JointProblem:
-    with open(path) as f:
-        return parse_request(yaml.safe_load(f))
+    """The joint problem of a MotionPlanRequest file; a ValueError ``path: reason`` if refused."""
+    data = _load(path)
+    try:
+        return parse_request(data)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def to_obstacles(prims: list[Primitive]) -> list[Obstacle]:
-    """Planner obstacles for the primitives (cylinders as their enclosing capsules)."""
-    from handover.shared.geometry import matrix_pose
-
+    """Planner obstacles for the primitives, each its own kind (a cylinder is a Cylinder)."""
     out: list[Obstacle] = []
     for p in prims:
         if p.type == BOX:
             out.append(Box(name=p.object_id, pose=matrix_pose(p.pose), size=p.dimensions))
         elif p.type == SPHERE:
             out.append(Sphere(name=p.object_id, center=tuple(p.pose[:3, 3]), radius=p.dimensions[0]))
-        else:
+        elif p.type == CYLINDER:
             h, r = p.dimensions
-            axis = p.pose[:3, 2] * (h / 2)
-            c = p.pose[:3, 3]
-            out.append(Capsule(name=p.object_id, a=tuple(c - axis), b=tuple(c + axis), radius=r))
+            out.append(Cylinder(name=p.object_id, pose=matrix_pose(p.pose), radius=r, length=h))
+        else:
+            raise ValueError(f"collision object {p.object_id!r}: unsupported primitive type {p.type}")
     return out
 
 

@@ -1,7 +1,7 @@
 """The planning scene of one request: the request's obstacles as Panda collision scenes.
 
-A request lists obstacles (spheres, capsules, boxes in panda_link0) by name. Three names mean
-something to the planner:
+A request lists obstacles (spheres, capsules, boxes, cylinders in panda_link0) by name. Three
+names mean something to the planner:
 
 - ``block``: the object being handed over. It is an obstacle for every motion except the last
   few centimetres of the approach and the grasp itself, where the open fingers surround it.
@@ -22,14 +22,14 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 import coal
 
 from handover.shared.geometry import pose_matrix
-from handover.shared.messages import Box, Capsule, Obstacle, Sphere
+from handover.shared.messages import Box, Capsule, Cylinder, Obstacle, Sphere
 from handover.shared.panda import CollisionScene, gripper_collision_objects, obstacle_shapes
 
 BLOCK = "block"
@@ -45,9 +45,12 @@ class Primitives:
     spheres: list
     capsules: list
     boxes: list
+    cylinders: list = field(default_factory=list)
+    """(pose 4x4 of the centre, its z the axis; radius; full length): true cylinders
+    (handover.shared.panda.obstacle_shapes)."""
 
     def scene(self, include_self: bool = True) -> CollisionScene:
-        return CollisionScene(self.spheres, self.capsules, self.boxes, include_self=include_self)
+        return CollisionScene(self.spheres, self.capsules, self.boxes, include_self=include_self, cylinders=self.cylinders)
 
     def gripper_check(self) -> GripperCheck:
         return GripperCheck(self)
@@ -59,7 +62,7 @@ class GripperCheck:
     coal's exact test on the pairs that might touch."""
 
     def __init__(self, prims: Primitives):
-        shapes = obstacle_shapes(prims.spheres, prims.capsules, prims.boxes)
+        shapes = obstacle_shapes(prims.spheres, prims.capsules, prims.boxes, prims.cylinders)
         self._objects = [coal.CollisionObject(shape, coal.Transform3s(T[:3, :3].copy(), T[:3, 3].copy()))
                          for _, shape, T in shapes]
         self._names = [name for name, _, _ in shapes]
@@ -99,6 +102,12 @@ def to_primitives(obstacles: list[Obstacle], padding: float = 0.0, skip: tuple[s
             except ValueError as exc:
                 raise ValueError(f"{where}: {exc}") from None
             out.boxes.append((T, tuple(s + 2 * pad for s in ob.size)))
+        elif isinstance(ob, Cylinder):
+            try:
+                T = pose_matrix(ob.pose)
+            except ValueError as exc:
+                raise ValueError(f"{where}: {exc}") from None
+            out.cylinders.append((T, ob.radius + pad, ob.length + 2 * pad))
         else:  # pydantic guarantees the union; a new kind must be taught here
             raise ValueError(f"{where}: unknown obstacle kind {type(ob).__name__}")
     return out
@@ -111,7 +120,7 @@ def _finite(p, where: str) -> tuple[float, float, float]:
 
 
 def obstacle_center(ob: Obstacle) -> np.ndarray:
-    """The centre of an obstacle (sphere centre, capsule midpoint, box centre)."""
+    """The centre of an obstacle (sphere centre, capsule midpoint, box or cylinder centre)."""
     if isinstance(ob, Sphere):
         return np.array(ob.center, dtype=float)
     if isinstance(ob, Capsule):
