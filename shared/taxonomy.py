@@ -73,6 +73,13 @@ GRIPPER_MAX_WIDTH = 0.08
 """The Franka hand's largest opening (m); a grasp opens to the block's width plus clearance."""
 GRASP_CLEARANCE = 0.02
 """Extra opening (m) beyond the block's width, 1 cm each side, before the fingers close."""
+GRASP_MIN_CLEARANCE = 0.01
+"""The least extra opening (m) a grasp is still tried with, 5 mm each side: a block wider than
+the gripper's 8 cm less this is refused. Why not GRASP_CLEARANCE: the executive opens the
+gripper fully whatever the block, so the clearance is a preference, and a measured block is
+often larger than the real one (closed-loop bench, seed 0, lifting: the fit overestimates the
+largest side by 1.4 / 2.5 cm p50 / p90, hand points continuing its faces), so refusing at the
+full clearance refused every candidate of blocks that fit."""
 GRASP_DEPTH_MAX = 0.015
 """How far (m) the TCP (the pads' centre) goes past the block face the gripper meets."""
 GRASP_DEPTH_FRACTION = 0.4

@@ -217,6 +217,10 @@ def fit_block(points: np.ndarray, T_wrist: np.ndarray, nominal: np.ndarray, sear
         a1, _ = _range(F2 @ n1)
         size[0] = d1 - a1
         size[1] = d2 - a2
+        for k in (0, 1):  # an edge-to-edge length past the largest block ran on into the hand: a guess
+            if size[k] > hi:
+                size[k] = hi
+                cut.append(k)
         c[1] = d2 - size[1] / 2.0
     else:
         size[1], c[1] = b2 - a2, (a2 + b2) / 2.0

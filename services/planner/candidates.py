@@ -189,7 +189,8 @@ class Candidate:
     widened: bool = False
     """One of the widened set, not of the paper's ten."""
     opening: float = GRIPPER_WIDTH_MAX
-    """The block's extent along this candidate's closing axis plus taxonomy.GRASP_CLEARANCE."""
+    """The block's extent along this candidate's closing axis plus taxonomy.GRASP_CLEARANCE
+    (may exceed the gripper's opening by up to GRASP_CLEARANCE - GRASP_MIN_CLEARANCE)."""
     blocked_by: str | None = None
     """What an in_collision candidate touched (see ``blame``): a group of OBSTACLE_GROUPS."""
     extra: dict = field(default_factory=dict)
@@ -250,9 +251,10 @@ def evaluate(cand: Candidate, q_start: np.ndarray, ik: IKSolver, scene: PlanScen
     fingers open around (with clearance) is refused first: the pads would land on the block.
     The gripper alone is tested next at both poses: if it touches the scene, no IK can help."""
     cand.opening = opening(cand.grasp, block)
-    if cand.opening > GRIPPER_WIDTH_MAX + 1e-9:
+    across = cand.opening - taxonomy.GRASP_CLEARANCE
+    if block is not None and across + taxonomy.GRASP_MIN_CLEARANCE > GRIPPER_WIDTH_MAX + 1e-9:
         cand.outcome = IN_COLLISION
-        cand.detail = (f"grasp: the block is {cand.opening - taxonomy.GRASP_CLEARANCE:.3f} m across this closing axis, "
+        cand.detail = (f"grasp: the block is {across:.3f} m across this closing axis, "
                        f"the fingers open {GRIPPER_WIDTH_MAX:.2f} m")
         cand.blocked_by = BLOCK_GROUP
         return cand
