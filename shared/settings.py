@@ -130,6 +130,11 @@ class PlannerSettings(Section):
         description="the path to the standoff ends with this much straight line along the approach axis (0: none); see planner.core",
     )
     padding_m: float = Field(default=0.005, ge=0, le=0.1, description="added to every obstacle but the block")
+    leave_m: float = Field(
+        default=0.15, ge=0, le=0.4,
+        description="a joint plan (home, drop) that starts nearer the hand's obstacles than this begins with a straight "
+        "line away from the hand to this distance; 0: never (see planner.leave)",
+    )
     motion_resolution_m: float = Field(
         default=0.01, gt=0, le=0.05, description="most any robot point may move between two collision checks"
     )

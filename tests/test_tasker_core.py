@@ -263,10 +263,14 @@ def test_a_hand_within_20_cm_outside_the_cone_makes_the_robot_back_off(planner):
     first = next(e for e in w.ex.trace if e.time >= t and e.operator != "follow plan")
     assert first.operator == "avoid human" and first.state["too_close_to_hand"] and not first.state["in_approach_region"]
     w.run(2.0)
-    assert any(r.kind == "joint" for r in w.requests)  # a plan home
+    home = [r for r in w.requests if r.kind == "joint"]
+    assert home  # a plan home, around the block still in the person's hand
+    assert "block" in {o.name for o in home[0].obstacles}
     other.visible = False  # the other hand goes away: the handover resumes
     assert w.run(15.0, until=lambda w: w.records)
     assert w.records[0].outcome == "success" and w.records[0].backoffs >= 1
+    drop = [r for r in w.requests if r.kind == "drop"]
+    assert drop and "block" not in {o.name for o in drop[-1].obstacles}  # the robot's own block is no obstacle
 
 
 AWAY = Q_HOME + np.array([-0.6, 0, 0, 0, 0, 0, 0])
@@ -400,8 +404,8 @@ def test_a_gripper_closing_on_nothing_opens_and_recovers(planner):
     assert ops[i - 1] == "grasp object"
     opened = next(e for e in w.ex.trace if e.operator == "open gripper")
     assert opened.state["has_obj"] and opened.state["gripper_fully_closed"]
-    w.run(1.5)
-    assert not w.ex.memory["has_obj"] and w.sim.width > 0.07 and "go to drop" not in w.ops()
+    assert w.run(1.5, until=lambda w: w.sim.width > 0.07)  # open again (the next attempt may follow at once)
+    assert not w.ex.memory["has_obj"] and "go to drop" not in w.ops()
     assert w.ex.trial.grasp_attempts == 1 and w.ex.trial.grasp_successes == 0
     hand.block_there = True  # the person holds it properly now: the next attempt takes it
     assert w.run(20.0, until=lambda w: w.records)

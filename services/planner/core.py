@@ -24,6 +24,9 @@ A request, by kind:
 - ``drop``: a joint-space plan to ``Q_DROP``.
 - ``joint``: a joint-space plan to ``q_goal``.
 
+A joint plan that starts within ``settings.leave_m`` of the hand's obstacles begins with a
+straight TCP line away from the hand (services.planner.leave).
+
 Semantic problems with a request (a start outside the joint limits, a grasp request of method
 ours without a label or hand pose, an empty-hand class, a block obstacle far from
 object_pose, a malformed obstacle) raise ValueError naming the problem: the service turns it
@@ -54,6 +57,7 @@ from handover.services.planner.candidates import (
     widened_candidates,
 )
 from handover.services.planner.ik import IKSolver
+from handover.services.planner.leave import leave_line
 from handover.services.planner.rrt import plan as plan_joint
 from handover.services.planner.scene import (
     BLOCK,
@@ -141,13 +145,22 @@ class Planner:
     # -- joint goals ---------------------------------------------------------------------------
 
     def _to_joint(self, request: PlanRequest, q_start: np.ndarray, goal: np.ndarray, deadline: float) -> PlanResult:
+        """RRT-Connect to ``goal``; from beside a hand, after a straight line away from it
+        (services.planner.leave), or the plain plan when no line leaves or none goes on from it."""
+        s = self.settings
         scene = self._scene(request, None).full
-        res = self._search(scene, q_start, goal, deadline)
+        lead = None
+        if s.leave_m > 0:
+            lead = leave_line(self.ik, list(request.obstacles), s.padding_m, q_start, s.leave_m, s.motion_resolution_m)
+        res = self._search(scene, q_start if lead is None else lead[-1], goal, deadline)
+        if not res.ok and lead is not None:
+            lead, res = None, self._search(scene, q_start, goal, deadline)
         if not res.ok:
             return PlanResult(stamp_ns=request.stamp_ns, cell=request.cell, request_id=request.request_id, ok=False,
                               failure=_joint_failure(scene, q_start, goal), error=f"no {request.kind} plan: {res.reason}")
+        path = res.path if lead is None else np.vstack([lead[:-1], res.path])
         return PlanResult(stamp_ns=request.stamp_ns, cell=request.cell, request_id=request.request_id, ok=True,
-                          trajectory=self._timed(res.path, request.kind))
+                          trajectory=self._timed(path, request.kind))
 
     # -- grasps --------------------------------------------------------------------------------
 

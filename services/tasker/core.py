@@ -950,7 +950,14 @@ class Executive:
         if not self.halt(keep=(purpose,)):
             return Status.RUNNING
         people = self.joint_people.get(purpose, True)
-        obstacles = scene.obstacles(self.s, self._body(), self.obs.camera, None, people=people)
+        # the block still in the person's hand and the fingers seen round it are obstacles of a
+        # way home as much as of a grasp: without them a back-off from beside the hand was
+        # planned through the fingers (bench, seed 0, 100 attentive trials: 4 of 14 first
+        # touches, all while backing off). Not once the robot has the block: it is the robot's.
+        T_obj = self.T_object if people and not self.memory["has_obj"] else None
+        obstacles = scene.obstacles(self.s, self._body(), self.obs.camera, T_obj, people=people,
+                                    object_size=self.object_size if T_obj is not None else None,
+                                    hand_points=self.hand_points if T_obj is not None else None)
         if q_goal is None:
             self._request(purpose, self.s.drop_budget_s, kind="drop", obstacles=obstacles)
         else:
