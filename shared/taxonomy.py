@@ -85,6 +85,10 @@ GRASP_DEPTH_MAX = 0.015
 GRASP_DEPTH_FRACTION = 0.4
 """...but never past this fraction of the block along the approach, so the pads (+-1 cm
 around the TCP) stay on the free part of the block and off the hand behind it."""
+GRASP_DEPTH_MIN = 0.007
+"""The shallowest grasp the planner's widened set tries (m past the face): the pads (about 2 cm
+tall) still hold the block by half their height, and the fingertips end up to 8 mm further
+from a palm or fingers behind the block than at GRASP_DEPTH_MAX."""
 NOMINAL_BLOCK = 0.04
 """Edge (m) of the block assumed when the caller gives no size: the paper's blocks."""
 MIN_OUT = 0.01

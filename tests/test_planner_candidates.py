@@ -176,6 +176,41 @@ def test_the_widened_set_is_ranked_by_departure_and_leaves_out_the_ten():
         assert abs(abs(w.grasp[:3, 1] @ Tc[:3, 1]) - 1) < 1 - math.cos(math.pi / 4) + 1e-9
 
 
+def test_the_shallow_grasps_back_out_to_the_least_depth_and_rank_after_the_deep_ones():
+    from handover.services.planner import core
+    from handover.services.planner.candidates import rotations, widened_poses
+    from handover.shared import taxonomy
+
+    rng = np.random.default_rng(8)
+    req = handover_request(rng, "on-open-palm", block_size=(0.038, 0.038, 0.038))
+    p = Planner()
+    base, block, T_obj = p.base_grasp(req), p.block(req), _pose(req.object_pose)
+    back = core._shallower(base, block, T_obj)
+    assert back == pytest.approx(0.015 - taxonomy.GRASP_DEPTH_MIN)  # a 3.8 cm block: 1.5 cm deep, out to 7 mm
+    assert core._shallower(base, None, T_obj) == 0.0  # no block known: no depth to change
+    wide = widened_poses(base, 0.10, 0.06, back)
+    shallow = [w for w in wide if w.shallow_m > 0]
+    assert sorted((w.theta_y, w.theta_z) for w in shallow) == sorted(rotations())
+    for w in shallow:  # each of the ten, moved back along its own approach, the TCP 7 mm past the face
+        deep = taxonomy.extent_along(block[0], block[1], w.grasp[:3, 2])
+        past = 0.5 * deep - (T_obj[:3, 3] - w.grasp[:3, 3]) @ w.grasp[:3, 2]
+        if w.theta_y == 0.0:
+            assert past == pytest.approx(taxonomy.GRASP_DEPTH_MIN, abs=1e-9)
+        np.testing.assert_allclose(w.grasp[:3, 3], (base @ translation_back(w, back))[:3, 3], atol=1e-9)
+    # the canonical orientation's shallow grasp comes before any turned candidate, after the deep ones
+    first = next(i for i, w in enumerate(wide) if w.shallow_m > 0)
+    assert wide[first].departure == pytest.approx(0.0)
+    assert all(w.departure == pytest.approx(0.0) for w in wide[:first])
+    plain, deep = widened_poses(base, 0.10, 0.06), [w for w in wide if w.shallow_m == 0]
+    assert len(plain) == len(deep) and all(np.array_equal(a.grasp, b.grasp) for a, b in zip(plain, deep))
+
+
+def translation_back(w, d):
+    from handover.services.planner.geometry import rot_y, rot_z, translation
+
+    return rot_y(w.theta_y) @ rot_z(w.theta_z) @ translation(0.0, 0.0, -d)
+
+
 def test_the_widened_set_is_tried_only_when_the_ten_fail_and_stops_at_the_first_plan():
     planner = Planner()
     rng = np.random.default_rng(3)

@@ -18,8 +18,12 @@ the ten at a short standoff (``short_standoff_m``: same directions, less room ne
 the block); steeper tilts about the closing axis (theta_y = +-3 pi/8); tilts about the
 approach's other axis (theta_x = +-pi/8, +-pi/4: the approach leans in the plane of the
 fingers, which still close on the same two faces); and small turns about the approach
-(theta_z = +-pi/8 from 0 and pi: a block not square to the canonical closing axis). No yaw of
-pi/2: it would close the fingers on the faces the person holds. The planner evaluates them
+(theta_z = +-pi/8 from 0 and pi: a block not square to the canonical closing axis); and, for
+a block of known size, the ten again with the grasp backed out to taxonomy.GRASP_DEPTH_MIN past
+the face (the shallow grasps: the fingertips stop further from the palm or the fingers behind
+the block; in the closed-loop bench the canonical on-open-palm grasp of a 3.8 cm block on the
+palm failed the gripper-alone check against the measured fingers for seconds at a time). No
+yaw of pi/2: it would close the fingers on the faces the person holds. The planner evaluates them
 one by one in rank order and stops at the first it can plan.
 
 Base grasp per method (the paper's three methods):
@@ -145,12 +149,17 @@ class Widened:
     grasp: np.ndarray
     standoff: np.ndarray
     departure: float
+    shallow_m: float = 0.0
+    """How far (m) the grasp is backed out along its approach from the canonical depth."""
 
 
-def widened_poses(canonical_grasp: np.ndarray, standoff_m: float, short_standoff_m: float) -> list[Widened]:
+def widened_poses(canonical_grasp: np.ndarray, standoff_m: float, short_standoff_m: float,
+                  shallow_m: float = 0.0) -> list[Widened]:
     """The widened set around ``canonical_grasp`` (see the module docstring), best first: by
-    departure from the canonical orientation, then the full standoff before the short one.
-    The paper's ten at the full standoff are not in it."""
+    departure from the canonical orientation, then the full standoff before the short one,
+    then the deep grasp before the shallow one. The paper's ten at the full standoff are not
+    in it. ``shallow_m`` > 0 adds the ten once more, each backed out along its approach by that
+    much (the shallow grasps)."""
     Tc = _check(canonical_grasp)
     rots = [(0.0, ty, tz) for tz in THETA_Z for ty in THETA_Y]
     rots += [(0.0, ty, tz) for tz in THETA_Z for ty in WIDE_THETA_Y]
@@ -165,7 +174,12 @@ def widened_poses(canonical_grasp: np.ndarray, standoff_m: float, short_standoff
             if d == standoff_m and tx == 0.0 and (ty, tz) in set(rotations()):
                 continue  # one of the paper's ten
             out.append(Widened(tx, ty, tz, d, Tg, Tg @ translation(0.0, 0.0, -d), dep))
-    out.sort(key=lambda w: (round(w.departure, 9), -w.standoff_m))
+    if shallow_m > 0:
+        for ty, tz in rotations():
+            Tg = Tc @ rot_y(ty) @ rot_z(tz) @ translation(0.0, 0.0, -shallow_m)
+            dep = departure(Tg[:3, :3], Tc[:3, :3])
+            out.append(Widened(0.0, ty, tz, standoff_m, Tg, Tg @ translation(0.0, 0.0, -standoff_m), dep, shallow_m))
+    out.sort(key=lambda w: (round(w.departure, 9), -w.standoff_m, w.shallow_m))
     return out
 
 
@@ -188,6 +202,8 @@ class Candidate:
     """Tilt about the TCP's x axis (widened candidates only)."""
     widened: bool = False
     """One of the widened set, not of the paper's ten."""
+    shallow_m: float = 0.0
+    """A shallow grasp of the widened set: backed out this far (m) along its approach."""
     opening: float = GRIPPER_WIDTH_MAX
     """The block's extent along this candidate's closing axis plus taxonomy.GRASP_CLEARANCE
     (may exceed the gripper's opening by up to GRASP_CLEARANCE - GRASP_MIN_CLEARANCE)."""
@@ -205,7 +221,8 @@ class Candidate:
         detail = self.detail
         if self.widened:
             stand = float(np.linalg.norm(self.grasp[:3, 3] - self.standoff[:3, 3]))
-            detail = f"widened (theta_x {self.theta_x:+.3f}, standoff {stand:.3f} m): {detail}"
+            shallow = f", {self.shallow_m * 100:.1f} cm shallower" if self.shallow_m > 0 else ""
+            detail = f"widened (theta_x {self.theta_x:+.3f}, standoff {stand:.3f} m{shallow}): {detail}"
         return CandidateOutcome(index=self.index, theta_y=self.theta_y, theta_z=self.theta_z, outcome=self.outcome,
                                 detail=detail, grasp_pose=matrix_pose(self.grasp),
                                 standoff_pose=matrix_pose(self.standoff))
@@ -298,11 +315,12 @@ def feasible_goals(canonical_grasp: np.ndarray, q_start: np.ndarray, ik: IKSolve
 
 
 def widened_candidates(canonical_grasp: np.ndarray, standoff_m: float, short_standoff_m: float,
-                       first_index: int = 10) -> list[Candidate]:
+                       first_index: int = 10, shallow_m: float = 0.0) -> list[Candidate]:
     """The widened set as candidates (not yet evaluated), in rank order, indexed from
     ``first_index`` on."""
-    return [Candidate(first_index + k, w.theta_y, w.theta_z, w.grasp, w.standoff, theta_x=w.theta_x, widened=True)
-            for k, w in enumerate(widened_poses(canonical_grasp, standoff_m, short_standoff_m))]
+    return [Candidate(first_index + k, w.theta_y, w.theta_z, w.grasp, w.standoff, theta_x=w.theta_x, widened=True,
+                      shallow_m=w.shallow_m)
+            for k, w in enumerate(widened_poses(canonical_grasp, standoff_m, short_standoff_m, shallow_m))]
 
 
 # --------------------------------------------------------------------------------------------

@@ -71,7 +71,7 @@ from handover.shared.geometry import pose_matrix
 from handover.shared.messages import Box, PlanFailure, PlanRequest, PlanResult
 from handover.shared.panda import GRIPPER_WIDTH_MAX, Q_MAX, Q_MIN
 from handover.shared.settings import PlannerSettings
-from handover.shared.taxonomy import HOLDING_CLASSES, NOMINAL_BLOCK
+from handover.shared.taxonomy import GRASP_DEPTH_MIN, HOLDING_CLASSES, NOMINAL_BLOCK, extent_along
 
 Q_DROP = np.array([-0.951, 0.003, 0.0, -2.28, 0.0, 2.283, 0.785])
 """The drop configuration: TCP at (0.30, -0.42, 0.25) m in panda_link0, gripper pointing down.
@@ -253,7 +253,8 @@ class Planner:
         plan.finish()
         if plan.chosen is None and s.widen and not over():
             # the ten are all blocked: the widened set, best first, one at a time, until one plans
-            wide = widened_candidates(base, s.standoff_m, s.short_standoff_m, first_index=len(cands))
+            wide = widened_candidates(base, s.standoff_m, s.short_standoff_m, first_index=len(cands),
+                                      shallow_m=_shallower(base, block, pose_matrix(request.object_pose)))
             for cand in wide:
                 if plan.chosen is not None or over():
                     break
@@ -340,6 +341,17 @@ class _Search:
             if self.chosen is None and not self._spent(cand):
                 self._search(cand, ap, None)
         self.unled = []
+
+
+def _shallower(base: np.ndarray, block: tuple[np.ndarray, np.ndarray] | None, T_obj: np.ndarray) -> float:
+    """How far the base grasp may back out along its approach and still be GRASP_DEPTH_MIN past
+    the face it meets (0 without a block: the baselines, whose depth means nothing)."""
+    if block is None:
+        return 0.0
+    z = base[:3, 2]
+    deep = extent_along(block[0], block[1], z)
+    depth = 0.5 * deep - float((T_obj[:3, 3] - base[:3, 3]) @ z)
+    return max(0.0, depth - GRASP_DEPTH_MIN)
 
 
 def _joint_failure(scene, q_start: np.ndarray, goal: np.ndarray) -> PlanFailure:
