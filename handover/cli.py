@@ -1,22 +1,31 @@
 """The ``handover`` command line: run the system, look at it, measure it.
 
 Every command reads the same settings as the services (``HANDOVER_`` environment variables and
-``.env``); its options override them for this run. ``handover COMMAND --help`` explains each.
+``.env``); its options override them for this run. ``handover COMMAND --help`` (or ``-h``)
+explains each; ``handover --version`` names the installed version.
+
+A command's result (a table, or with ``--json`` one JSON object) goes to stdout; progress, notes
+and errors go to stderr, and an error exits non-zero, so ``handover run ... --json | jq`` and
+``handover status | less`` get only the result. :mod:`handover.cli_output` says how a piped
+table keeps its full width.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as package_version
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from handover.cli_bench import bench as bench_command
 from handover.cli_classifier import app as classifier_app
+from handover.cli_output import flags_without_placeholder, lines, stderr, stdout
 from handover.cli_planner import app as planner_app
 from handover.cli_world import app as world_app
 from handover.shared.runtime import stop_on_signals
@@ -29,7 +38,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},  # inherited by every subcommand
 )
+flags_without_placeholder()
 bus_app = typer.Typer(help="The message bus: measure it.", no_args_is_help=True)
 app.add_typer(bus_app, name="bus")
 app.add_typer(classifier_app, name="classifier")
@@ -38,13 +49,37 @@ app.add_typer(planner_app, name="planner")
 panel_app = typer.Typer(help="The operator panel: measure it.", no_args_is_help=True)
 app.add_typer(panel_app, name="panel")
 app.command("bench")(bench_command)
-console = Console()
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]
 PortOpt = Annotated[
     Optional[int], typer.Option(help="Service i listens on tcp/127.0.0.1:<base-port + i> (default: HANDOVER_LAUNCHER__BASE_PORT or 7450).")
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+
+
+def _version() -> str:
+    """The installed package's version: pyproject.toml is its one source, read through the
+    metadata the install wrote (a bare source tree without an install has none)."""
+    try:
+        return package_version("handover")
+    except PackageNotFoundError:
+        return "unknown (not installed; pip install -e .)"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        print(f"handover {_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    show_version: Annotated[
+        bool, typer.Option("--version", callback=_print_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    # no docstring on purpose: the Typer's help above is the root's help text
+    pass
 
 
 def _settings(cell: str | None = None, base_port: int | None = None, connect: list[str] | None = None) -> Settings:
@@ -85,6 +120,7 @@ def up(
         launcher = Launcher(settings, services)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--only") from None
+    console = stdout()
     console.print(f"[bold]handover up[/]: cell {settings.cell}; endpoints:")
     for name, ep in launcher.endpoints.items():
         if name in services:
@@ -141,7 +177,7 @@ def _print_status(rows: list[dict]) -> None:
             f"{r['heard_s_ago']} s ago" if r["heard_s_ago"] is not None else "never",
             r["last_error"] or "",
         )
-    console.print(table)
+    stdout().print(table)
 
 
 @app.command()
@@ -161,6 +197,7 @@ def status(
     else:
         _print_status(rows)
     if not any(r["alive"] for r in rows):
+        stderr().print("no service is alive: start them with `handover up` (or check --cell and --connect)")
         raise typer.Exit(1)
 
 
@@ -193,7 +230,7 @@ def demo(
         raise typer.BadParameter("give --feed or --scenario, not both")
     _configure_logging()
     run_demo(
-        _settings(cell, base_port), scenario, feed, seed, loop, console, stop_on_signals(),
+        _settings(cell, base_port), scenario, feed, seed, loop, stdout(), stop_on_signals(),
         rrd=rrd, telemetry=not no_telemetry, settle_s=settle,
     )
 
@@ -212,7 +249,7 @@ def bus_bench(
     """
     from handover import bus_bench as bb
 
-    result = bb.run(latency_n, throughput_n, rate, log=(lambda _m: None) if as_json else console.print)
+    result = bb.run(latency_n, throughput_n, rate, log=(lambda _m: None) if as_json else lines(stderr()))
     result["targets"] = {
         "depth_p99_ms<=5": result["depth"].get("p99_ms", float("inf")) <= 5.0,
         "depth_fps>=200": result["depth"].get("throughput_msgs_per_s", 0.0) >= 200.0,
@@ -236,6 +273,7 @@ def bus_bench(
             f"{e.get('throughput_MB_per_s', 0):.1f}",
             str(lost),
         )
+    console = stdout()
     console.print(table)
     console.print(f"targets: {result['targets']}")
 
@@ -258,9 +296,9 @@ def run(
         raise typer.BadParameter(f"{feed}: no such file", param_hint="--feed")
     _configure_logging()
     try:
-        records = run_feed(feed, method, _settings(cell, base_port), progress=None if as_json else console.print)
+        records = run_feed(feed, method, _settings(cell, base_port), progress=None if as_json else lines(stderr()))
     except (FeedError, RunError) as exc:
-        console.print(f"[red]{exc}[/]")
+        stderr().print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
         raise typer.Exit(2) from None
     if as_json:
         print(json.dumps({"feed": str(feed), "method": method, "trials": records}))
@@ -276,7 +314,7 @@ def run(
         table.add_column(labels[c], no_wrap=True)
     for r in records:
         table.add_row(*["-" if r.get(c) is None else (f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c])) for c in cols])
-    console.print(table)
+    stdout().print(table)
 
 
 @panel_app.command("bench")

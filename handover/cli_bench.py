@@ -7,10 +7,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from tqdm import tqdm
 
-console = Console(stderr=True)
+from handover.cli_output import stdout
+
 DEFAULT_OUT = Path("runs/bench")
 
 
@@ -73,7 +73,8 @@ def bench(
     if as_json:
         print(json.dumps({**result["meta"], **t, "files": files}))
         return
-    console.print(report.markdown(t))
+    console = stdout()  # the tables are the result: stdout; the progress bar is on stderr
+    console.print(report.markdown(t), markup=False, highlight=False)
     m = result["meta"]
     console.print(f"{len(result['rows'])} trials, {m['simulated_s']:.0f} s simulated in {m['wall_s']:.0f} s wall: "
                   f"{m['realtime_factor']}x real time ({m.get('per_worker_realtime_factor')}x per worker)")

@@ -7,13 +7,12 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from handover.cli_output import lines, stderr, stdout
 from handover.shared.taxonomy import GRASP_CLASSES
 
 app = typer.Typer(help="The grasp classifier: train it, export it to ONNX, evaluate it, benchmark it.", no_args_is_help=True)
-console = Console(stderr=True)
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 
 
@@ -38,8 +37,8 @@ def train(
     from handover.services.classifier.training.train import train as run
 
     _need(data, "dataset directory")
-    summary = run(data, out, epochs, batch_size, lr, seed, val_subject, threads, limit, log=console.print)
-    console.print(f"best validation accuracy {summary['best_val_acc']:.4f}; checkpoints and curves in {out}")
+    summary = run(data, out, epochs, batch_size, lr, seed, val_subject, threads, limit, log=lines(stderr()))
+    stderr().print(f"best validation accuracy {summary['best_val_acc']:.4f}; checkpoints and curves in {out}")
     print(json.dumps(summary))
 
 
@@ -53,7 +52,7 @@ def export(
 
     _need(checkpoint, "checkpoint")
     card = run(checkpoint, out)
-    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and its card; sha256 {card['sha256'][:16]}...")
+    stderr().print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and its card; sha256 {card['sha256'][:16]}...")
 
 
 @app.command("eval")
@@ -95,7 +94,7 @@ def evaluate(
         table.add_row("nominal place (fallback)", str(result["n"]), "", pq(result["nominal_position_cm"], 2), "")
         table.add_row(f"used by the tasker (sigma <= {100 * result['used_sigma_max_m']:.1f} cm)", str(result["n"]), "",
                       pq(result["used_position_cm"], 2), "")
-        Console().print(table)
+        stdout().print(table)
         return
     if (data is None) == (feed is None):
         raise typer.BadParameter("give exactly one of --data or --feed")
@@ -117,7 +116,7 @@ def evaluate(
             entry["steady"] = {k: result["steady"][k] for k in ("n", "accuracy", "per_class")}
         card.setdefault("accuracy", {})[key] = entry
         card_path(net.path).write_text(json.dumps(card, indent=1))
-        console.print(f"recorded under accuracy.{key} in {card_path(net.path)}")
+        stderr().print(f"recorded under accuracy.{key} in {card_path(net.path)}")
     if as_json:
         print(json.dumps(result))
         return
@@ -131,7 +130,7 @@ def evaluate(
     if result.get("steady"):
         st = result["steady"]
         table.add_row("steady hand over the table", str(st["n"]), f"{st['accuracy']:.3f}", "")
-    Console().print(table)
+    stdout().print(table)
 
 
 @app.command()
@@ -165,4 +164,4 @@ def bench(
         torch_ms = "n/a (no torch)" if n["torch_ms"] is None else f"{n['torch_ms']:.2f} ms"
         sp = "" if n["speedup"] is None else f" = {n['speedup']:.2f}x"
         t.add_row(f"network {k}: onnxruntime vs torch", f"{n['onnxruntime_ms']:.2f} ms vs {torch_ms}{sp}", f">= {target}x")
-    Console().print(t)
+    stdout().print(t)

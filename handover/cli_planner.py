@@ -7,12 +7,12 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 from tqdm import tqdm
 
+from handover.cli_output import stderr, stdout
+
 app = typer.Typer(help="The motion planner: benchmarks and MoveIt-format problem sets.", no_args_is_help=True)
-console = Console(stderr=True)
 
 
 def _bar(desc: str):
@@ -56,7 +56,7 @@ def bench(
     t.add_column("what"), t.add_column("value")
     for k, v in result.items():
         t.add_row(k, json.dumps(v) if isinstance(v, (dict, list)) else str(v))
-    Console().print(t)
+    stdout().print(t)
 
 
 @app.command("mbm-generate")
@@ -71,4 +71,4 @@ def mbm_generate(
     bar = tqdm(desc="problems", unit="problem")
     counts = mbm.generate(out, per_set, seed=seed, progress=lambda *_: bar.update(1))
     bar.close()
-    console.print(f"wrote {sum(counts.values())} problems to {out}: {counts}")
+    stderr().print(f"wrote {sum(counts.values())} problems to {out}: {counts}")

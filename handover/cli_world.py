@@ -7,11 +7,11 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from handover.cli_output import stderr, stdout
+
 app = typer.Typer(help="The simulated world: hands holding blocks, a simulated Azure Kinect, datasets and feeds.", no_args_is_help=True)
-console = Console(stderr=True)
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 
 
@@ -30,7 +30,7 @@ def dataset(
 
     ids = list(range(first_subject, first_subject + subjects))
     s = make_dataset(out, subjects=ids, per_class=per_class, seed=seed, n_points=points, workers=workers, progress=True)
-    console.print(f"{s['samples']} crops in {s['shards']} shards at {s['samples_per_s']:.0f} samples/s -> {out}")
+    stderr().print(f"{s['samples']} crops in {s['shards']} shards at {s['samples_per_s']:.0f} samples/s -> {out}")
     print(json.dumps(s))
 
 
@@ -53,7 +53,7 @@ def bench(
     for k in r:
         t.add_column(k)
     t.add_row(*[str(v) for v in r.values()])
-    Console().print(t)
+    stdout().print(t)
 
 
 @app.command()
@@ -83,7 +83,7 @@ def record(
 
     s = run(scenario, out, seed, side, duration, workers, progress, start=start)
     bar.close()
-    console.print(f"{s['frames']} frames ({s['seconds']:.1f} s) -> {out} ({s['bytes'] / 1e6:.1f} MB)")
+    stderr().print(f"{s['frames']} frames ({s['seconds']:.1f} s) -> {out} ({s['bytes'] / 1e6:.1f} MB)")
     print(json.dumps(s))
 
 
@@ -97,7 +97,7 @@ def scenarios() -> None:
     for name, make in SCENARIOS.items():
         segs = make()
         t.add_row(name, f"{sum(s.duration for s in segs):.1f}", " -> ".join(f"{s.label}{'' if s.end is not None else ' (rest)'}" for s in segs))
-    Console().print(t)
+    stdout().print(t)
 
 
 @app.command()
@@ -122,4 +122,4 @@ def show(
         sh.feed_frame(feed, frame, out)
     else:
         sh.class_grid(out, seed)
-    console.print(f"wrote {out}")
+    stderr().print(f"wrote {out}")

@@ -50,3 +50,59 @@ def test_bus_bench_json_runs_the_real_path():
         assert 0 < e["p50_ms"] <= e["p99_ms"]
     assert result["depth"]["payload_bytes"] > 640 * 576 * 2
     assert result["decode_errors"] == {}
+
+
+def test_version_prints_the_package_version():
+    from importlib.metadata import version
+
+    from typer.testing import CliRunner
+
+    r = CliRunner().invoke(app, ["--version"])
+    assert r.exit_code == 0, r.output
+    assert r.output == f"handover {version('handover')}\n"
+
+
+@pytest.mark.parametrize("path", [(), ("bench",), ("world", "scenarios")], ids=lambda p: " ".join(p) or "handover")
+def test_dash_h_is_help(path):
+    from typer.testing import CliRunner
+
+    runner = CliRunner()
+    short, long = runner.invoke(app, [*path, "-h"]), runner.invoke(app, [*path, "--help"])
+    assert short.exit_code == 0, short.output
+    assert "Usage" in short.output and short.output == long.output
+
+
+def _options(group, prefix=()):
+    for path, cmd in _commands(group, prefix):
+        for p in getattr(cmd, "params", ()):
+            yield path, p
+
+
+def test_flags_read_as_flags():
+    """A flag's help shows no value placeholder (`--json <bool>` invited `--json true`), a flag
+    takes no value, and every option that takes one still shows its type."""
+    from typer.testing import CliRunner
+
+    root = get_command(app)
+    flags = sorted({path for path, p in _options(root) if getattr(p, "is_flag", False)})
+    assert ("status",) in flags and ("run",) in flags
+    runner = CliRunner()
+    for path in flags:
+        out = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "200"})
+        assert out.exit_code == 0 and "<bool>" not in out.output, (path, out.output)
+    status_help = runner.invoke(app, ["status", "--help"], env={"COLUMNS": "200"}).output
+    assert "--wait" in status_help and "<float>" in status_help
+    line = next(ln for ln in status_help.splitlines() if "--json" in ln)
+    assert line.split("--json", 1)[1].split()[0] == "Print"  # the help text follows the flag directly
+
+
+def test_json_is_a_flag():
+    from typer.testing import CliRunner
+
+    args = ["status", "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait", "0.2", "--cell", "nobody"]
+    r = CliRunner().invoke(app, [*args, "--json"])
+    assert r.exit_code == 1  # nobody alive; the result is still JSON on stdout
+    assert json.loads(r.stdout)["services"]
+    assert "no service is alive" in r.stderr
+    r = CliRunner().invoke(app, [*args, "--json", "true"])
+    assert r.exit_code == 2 and "true" in r.stderr  # a flag takes no value: a usage error that names it

@@ -4,13 +4,17 @@ what reaches the bus."""
 
 from __future__ import annotations
 
+import json
+import re
 import time
+from pathlib import Path
 
 import jsonschema
 import pytest
 from fastapi.testclient import TestClient
 
 from handover.services.panel.app import create_app
+from handover.services.panel.models import Problem
 from handover.services.panel.outbox import BusOutbox
 from handover.services.panel.store import PanelStore, aggregate
 from handover.shared import topics
@@ -92,7 +96,7 @@ def test_mutating_endpoints_refuse_without_the_token(panel):
     "body, words",
     [
         ({"action": "fly"}, ["action", "start"]),
-        ({"action": "set_method"}, ["method", "missing"]),
+        ({"action": "set_method"}, ["method", "required"]),
         ({"action": "start", "method": "magic"}, ["method", "ours"]),
         ({"action": "pause", "extra": 1}, ["extra", "not permitted"]),
         ({}, ["action", "discriminator"]),
@@ -298,3 +302,132 @@ def test_page_is_served(panel):
     for asset in ("/static/app.js", "/static/style.css"):
         assert client.get(asset).status_code == 200
     assert "E-STOP" in r.text and 'id="probs"' in r.text and 'id="timeline"' in r.text
+
+
+def test_status_shows_no_host_path(panel, tmp_path):
+    """The services' heartbeats name files by their absolute paths (the replay's file, the
+    classifier's model, a refusal); /api/status shows them relative to the project or by name."""
+    client, _, probe, _, app = panel
+    project = Path(__file__).resolve().parents[1]
+    t0 = time.time_ns()
+    home_file = f"{Path.home()}/.cache/handover/feeds/present-on-open-palm-0.mcap"
+    probe.publish(topics.STATUS, ServiceStatus(
+        stamp_ns=t0, cell=probe.cell, service="camera_replay", pid=1, uptime_s=1.0,
+        state=f"refused: {tmp_path}/gone.mcap: no such file", last_error=f"feed: {home_file}.",
+        detail={"file": str(project / "data" / "hold-pinch-side.mcap"), "frame": 3}), service="camera_replay")
+    probe.publish(topics.STATUS, ServiceStatus(
+        stamp_ns=t0, cell=probe.cell, service="classifier", pid=2, uptime_s=1.0, state="running",
+        detail={"model": "/opt/elsewhere/models/grasp.onnx", "url": "http://127.0.0.1:8080/", "bus": "tcp/127.0.0.1:7451"}),
+        service="classifier")
+
+    def heard():
+        s = client.get("/api/status").json()
+        return s["feed"]["state"] is not None and any(h["status"] for h in s["services"] if h["service"] == "classifier")
+
+    assert wait_for(heard, 5)
+    r = client.get("/api/status")
+    assert r.status_code == 200
+    check(app, "/api/status", "get", r)
+    text = r.text
+    for host_path in (str(project), str(tmp_path), str(Path.home()), "/opt/elsewhere", "/.cache"):
+        assert host_path not in text, (host_path, text)
+    assert not re.search(r'"/|[ (]/[\w.]', text), text  # no string starts a path at the root
+    s = r.json()
+    assert s["feed"]["detail"]["file"] == "data/hold-pinch-side.mcap"  # inside the project: relative to it
+    assert s["feed"]["state"] == "refused: gone.mcap: no such file"  # elsewhere: the file's name
+    services = {h["service"]: h["status"] for h in s["services"] if h["status"]}
+    assert services["camera_replay"]["last_error"] == "feed: present-on-open-palm-0.mcap."
+    assert services["classifier"]["detail"] == {"model": "grasp.onnx", "url": "http://127.0.0.1:8080/", "bus": "tcp/127.0.0.1:7451"}
+
+
+def _one_shape(r, status: int, *extra: str) -> dict:
+    assert r.status_code == status, (status, r.status_code, r.text)
+    assert r.headers["content-type"].startswith("application/json"), r.headers
+    body = r.json()
+    assert isinstance(body, dict) and isinstance(body.get("detail"), str) and body["detail"].strip(), body
+    assert set(body) - set(extra) == {"detail"}, body
+    if not extra:
+        Problem.model_validate(body)
+    return body
+
+
+def test_every_error_has_the_one_shape(panel):
+    """Host refusal, 401, 404, 405, 422 (validation and unreadable JSON), 400, 503 and 500: each
+    answers {"detail": "<why>"}, the status codes unchanged, and the document says so for 422."""
+    client, store, _, _, app = panel
+    assert "Host" in _one_shape(client.get("/api/status", headers={"Host": "evil.example"}), 400)["detail"]
+    assert _one_shape(client.post("/api/control", json={"action": "pause"}), 401)["detail"] == "missing bearer token"
+    _one_shape(client.get("/api/nothing"), 404)
+    _one_shape(client.get("/static/nothing.js"), 404)
+    r = client.delete("/api/status")
+    _one_shape(r, 405)
+    assert "GET" in r.headers["allow"]  # the handler keeps the exception's headers
+    bad = {
+        "unknown action": client.post("/api/control", json={"action": "fly"}, headers=AUTH),
+        "missing field": client.post("/api/control", json={"action": "set_method"}, headers=AUTH),
+        "not json": client.post("/api/control", content=b"{not json", headers={**AUTH, "Content-Type": "application/json"}),
+        "form": client.post("/api/control", data={"action": "pause"}, headers=AUTH),
+        "list": client.post("/api/control", json=[1, 2, 3], headers=AUTH),
+        "config": client.put("/api/config", json={"no_such_section": {}}, headers=AUTH),
+    }
+    for what, r in bad.items():
+        body = _one_shape(r, 422)
+        assert ":" in body["detail"], (what, body)  # where, then why
+    assert "json" in bad["not json"].json()["detail"].lower()
+    assert "body.set_method.method" in bad["missing field"].json()["detail"]
+    for path, method in (("/api/control", "post"), ("/api/config", "put")):
+        check(app, path, method, bad["unknown action" if method == "post" else "config"])
+    assert "HTTPValidationError" not in json.dumps(app.openapi())
+    r = client.post("/api/control", content=b"\xff\xfe\x00garbage", headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code in (400, 422)  # not UTF-8: FastAPI's 400, or the decoder's 422
+    _one_shape(r, r.status_code)
+
+    ready = _one_shape(client.get("/readyz"), 503, "ready", "bus", "required", "alive", "missing")
+    assert "robot_sim" in ready["detail"] and ready["missing"] == ["robot_sim"]
+    check(app, "/readyz", "get", client.get("/readyz"))
+
+    def broken():
+        raise RuntimeError("a bug")
+
+    store.status = broken
+    with TestClient(app, base_url=BASE, raise_server_exceptions=False) as quiet:
+        assert _one_shape(quiet.get("/api/status"), 500)["detail"] == "internal error: RuntimeError"
+
+
+def test_the_page_has_an_icon(panel):
+    client, *_ = panel
+    page = client.get("/")
+    assert '<link rel="icon" href="/static/favicon.svg" type="image/svg+xml">' in page.text
+    icon = client.get("/static/favicon.svg")
+    assert icon.status_code == 200 and icon.headers["content-type"].startswith("image/svg+xml")
+    assert icon.text.lstrip().startswith("<svg") and "<script" not in icon.text and " on" not in icon.text  # no code
+    legacy = client.get("/favicon.ico")
+    assert legacy.status_code == 200 and legacy.headers["content-type"].startswith("image/svg+xml")
+    assert legacy.content == icon.content
+    assert "img-src 'self'" in page.headers["content-security-policy"]  # the policy lets the page show it
+
+
+def test_the_event_stream_shows_no_host_path_either(panel):
+    """/api/events sends the same public document as /api/status (read to its end: the panel's
+    shutdown event closes the stream)."""
+    import asyncio
+    import threading
+
+    import httpx
+
+    client, store, probe, _, app = panel
+    model = f"{Path.home()}/models/grasp.onnx"
+    probe.publish(topics.STATUS, ServiceStatus(stamp_ns=time.time_ns(), cell=probe.cell, service="classifier", pid=2,
+                                               uptime_s=1.0, state="running", detail={"model": model}), service="classifier")
+    assert wait_for(lambda: model in store.status().model_dump_json(), 5)  # the store has it; the stream must not show it
+    shutdown = threading.Event()
+    streaming = create_app(store, app.state.outbox, TOKEN, shutdown=shutdown)
+    threading.Timer(0.5, shutdown.set).start()
+
+    async def read() -> str:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=streaming), base_url=BASE) as c:
+            return (await c.get("/api/events", timeout=10)).text
+
+    text = asyncio.run(read())
+    assert text.startswith("event: status\ndata: {"), text[:200]
+    assert model not in text and str(Path.home()) not in text and '"model":"grasp.onnx"' in text

@@ -23,9 +23,9 @@ E-STOP's latency are untouched.
 from __future__ import annotations
 
 import ipaddress
-import json
 from collections.abc import Iterable
 
+from handover.services.panel.models import Problem
 from handover.shared.settings import PanelSettings
 
 PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
@@ -94,7 +94,7 @@ class Guard:
         if why is not None:
             if scope["type"] == "websocket":
                 return await send({"type": "websocket.close", "code": 1008})
-            body = json.dumps({"detail": why}).encode()
+            body = Problem(detail=why).model_dump_json().encode()  # the panel's one error shape
             await send({"type": "http.response.start", "status": 400,
                         "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), *extra]})
             return await send({"type": "http.response.body", "body": body})

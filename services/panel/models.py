@@ -45,7 +45,10 @@ class Out(BaseModel):
 
 
 class Problem(Out):
-    """A refusal: why the request was not done."""
+    """Every refusal and failure of the panel's HTTP surface: why the request was not done.
+
+    One shape for all of them (the Host refusal, 401, 404, 405, 422, 503, 500), so a client reads
+    ``detail`` and shows it, whatever went wrong; a 422 names the field and the reason in it."""
 
     detail: str = Field(examples=["missing bearer token"])
 
@@ -63,6 +66,8 @@ class Readiness(Out):
     required: list[str] = Field(description="services /readyz waits for (panel.required)")
     alive: list[str] = Field(description="services whose liveliness tokens are visible now")
     missing: list[str] = Field(description="required services not alive")
+    detail: str | None = Field(default=None, description="why the panel is not ready (the 503's reason, as in every "
+                                                         "error answer); null when ready")
 
 
 # -- state ------------------------------------------------------------------------------------

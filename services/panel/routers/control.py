@@ -47,12 +47,15 @@ CONFIG_EXAMPLES = {
                                                   for name, model in list(CONFIG_SECTIONS.items())[:1]}},
 }
 
+INVALID = {422: {"model": Problem, "description": "the body is not valid: each field and why, in detail"}}
+"""Documents the 422 as the panel's one error shape (FastAPI would name its own list of errors)."""
+
 router = APIRouter(tags=["control"])
 
 
 @router.post(
     "/api/control", response_model=ControlReply, summary="start, pause, resume, stop, estop, reset, set_method",
-    responses={**AUTH_RESPONSES, 503: {"model": Problem, "description": "the bus refused the message"}},
+    responses={**AUTH_RESPONSES, **INVALID, 503: {"model": Problem, "description": "the bus refused the message"}},
     openapi_extra={"requestBody": {"content": {"application/json": {"examples": CONTROL_EXAMPLES}}}},
 )
 def control(body: ControlRequest, _: Operator, store: StoreDep, outbox: OutboxDep, clock: ClockDep) -> ControlReply:
@@ -95,7 +98,7 @@ def get_config(store: StoreDep) -> ConfigState:
 
 @router.put(
     "/api/config", response_model=ConfigState, summary="Change thresholds (fields left out keep their value)",
-    responses=AUTH_RESPONSES,
+    responses={**AUTH_RESPONSES, **INVALID},
     openapi_extra={"requestBody": {"content": {"application/json": {"examples": CONFIG_EXAMPLES}}}},
 )
 def put_config(body: ConfigValues, _: Operator, store: StoreDep) -> ConfigState:  # type: ignore[valid-type]

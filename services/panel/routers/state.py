@@ -4,15 +4,29 @@ The stream sends ``event: status`` whenever the store's version moved (polled ev
 ``panel.events_period_s``), ``event: trials`` when a trial finished, and a keep-alive comment
 after 15 s of quiet; it ends when the client goes away or the panel shuts down, so an open
 stream never holds the process past its stop.
+
+No host paths. The heartbeats the status document nests carry the services' own words: the
+replay's ``file``, the classifier's ``model``, a refusal such as ``refused: /home/.../x.mcap: no
+such file``. Those absolute paths tell whoever reads the panel how this machine is laid out
+(user names, home and cache folders) and mean nothing on another one. :func:`public` rewrites
+every absolute path in the document's strings before it leaves, both in ``/api/status`` and in
+the stream: a path inside the project becomes relative to it (``data/hold-pinch-side.mcap``),
+any other the file's name (``present-on-open-palm-0.mcap``). The services keep the full paths in
+their own logs.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
+import re
+from pathlib import Path, PurePosixPath
+from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 
+import handover.shared
 from handover.services.panel.deps import ShutdownDep, StoreDep
 from handover.services.panel.models import OUTCOMES, Status, Trials
 from handover.shared.taxonomy import GRASP_CLASSES
@@ -48,13 +62,46 @@ EVENTS_RESPONSE = {
     "content": {"text/event-stream": {"schema": {"type": "string"}, "example": "event: status\ndata: {\"cell\": \"cell0\", ...}\n\n"}},
 }
 
+PROJECT = Path(handover.shared.__file__).resolve().parents[1]
+"""The folder that holds shared/, services/...: the repository in a checkout."""
+ABSOLUTE_PATH = re.compile(r"(?<![\w.:/~-])/[^\s'\"`,;:()\[\]{}<>|]+")
+"""An absolute POSIX path inside a string: a ``/`` that starts a word (not the ``/`` of a URL,
+of ``tcp/127.0.0.1`` or of ``p50/p99``), up to a space, quote, bracket, comma or colon."""
+
+
+def shown_path(path: str) -> str:
+    """What the panel shows of an absolute path: relative to the project, else the file's name."""
+    trail = len(path) - len(path.rstrip("."))  # the full stop of a sentence is not the path's
+    p = PurePosixPath(path[:len(path) - trail] if trail else path)
+    try:
+        name = p.relative_to(PROJECT).as_posix()
+    except ValueError:
+        name = p.name
+    return (name or ".") + path[len(path) - trail:]
+
+
+def _scrub(value: Any) -> Any:
+    if isinstance(value, str):
+        return ABSOLUTE_PATH.sub(lambda m: shown_path(m.group(0)), value) if "/" in value else value
+    if isinstance(value, dict):
+        return {k: _scrub(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_scrub(v) for v in value]
+    return value
+
+
+def public(status: Status) -> dict:
+    """The status document as JSON, without a host path in it (see the module's docstring)."""
+    return _scrub(status.model_dump(mode="json"))
+
+
 router = APIRouter(tags=["state"])
 
 
 @router.get("/api/status", response_model=Status, summary="Services, feed, grasp, operator, robot, trial",
             responses={200: {"content": {"application/json": {"example": STATUS_EXAMPLE}}}})
-def status(store: StoreDep) -> Status:
-    return store.status()
+def status(store: StoreDep) -> dict:
+    return public(store.status())
 
 
 @router.get("/api/trials", response_model=Trials, summary="Finished trials and Table I per method",
@@ -75,7 +122,7 @@ async def events(request: Request, store: StoreDep, shutdown: ShutdownDep):
                 return
             if store.version != seen:
                 seen = store.version
-                yield f"event: status\ndata: {store.status().model_dump_json()}\n\n"
+                yield f"event: status\ndata: {json.dumps(public(store.status()), separators=(',', ':'))}\n\n"
                 quiet = 0.0
             if store.trials_version != trials_seen:
                 trials_seen = store.trials_version
