@@ -429,5 +429,159 @@ def test_the_event_stream_shows_no_host_path_either(panel):
             return (await c.get("/api/events", timeout=10)).text
 
     text = asyncio.run(read())
-    assert text.startswith("event: status\ndata: {"), text[:200]
+    assert re.match(r"retry: \d+\n\nid: [^\n]+\nevent: status\ndata: \{", text), text[:200]  # the full document first
     assert model not in text and str(Path.home()) not in text and '"model":"grasp.onnx"' in text
+
+
+def _sse(text: str) -> list[dict[str, str]]:
+    """A server-sent event stream as its events' fields (comments dropped), per the HTML spec."""
+    events = []
+    for block in text.split("\n\n"):
+        fields = {}
+        for line in block.split("\n"):
+            if not line or line.startswith(":"):
+                continue
+            name, _, value = line.partition(":")
+            fields[name] = value.removeprefix(" ")
+        if fields:
+            events.append(fields)
+    return events
+
+
+def _rfc7386(target, patch):
+    """RFC 7386's apply, written here from the RFC and not imported, so the panel's diff is checked
+    against the standard and not against itself."""
+    if not isinstance(patch, dict):
+        return patch
+    out = dict(target) if isinstance(target, dict) else {}
+    for k, v in patch.items():
+        if v is None:
+            out.pop(k, None)
+        else:
+            out[k] = _rfc7386(out.get(k), v)
+    return out
+
+
+def _no_nulls(doc):
+    """What a merge patch can carry of ``doc``: members that are null are absent (arrays are values
+    in RFC 7386, sent whole, nulls inside them included)."""
+    if isinstance(doc, dict):
+        return {k: _no_nulls(v) for k, v in doc.items() if v is not None}
+    return doc
+
+
+def _stream(store, app, seconds: float, headers: dict | None = None) -> tuple[str, float]:
+    """Read /api/events for ``seconds`` (the panel's shutdown event ends it), and how long it took."""
+    import asyncio
+    import threading
+
+    import httpx
+
+    shutdown = threading.Event()
+    streaming = create_app(store, app.state.outbox, TOKEN, shutdown=shutdown)
+    threading.Timer(seconds, shutdown.set).start()
+
+    async def read() -> str:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=streaming), base_url=BASE) as c:
+            return (await c.get("/api/events", headers=headers or {}, timeout=seconds + 10)).text
+
+    t0 = time.monotonic()
+    text = asyncio.run(read())
+    return text, time.monotonic() - t0
+
+
+def test_merge_patch_round_trips_real_status_documents(panel):
+    from handover.services.panel import merge_patch
+    from handover.services.panel.routers.state import public
+
+    _, store, *_ = panel
+    before = public(store.status())
+    t0 = time.time_ns()
+    store.on_grasp(_estimate(t0))
+    store.on_tasker(TaskerState(stamp_ns=t0, tick=3, operator="approach", trial_id="trial-1", logical_state={"has_obj": False}))
+    store.on_robot(RobotState(stamp_ns=t0, q=(0, -0.78, 0, -2.35, 0, 1.57, 0.78), gripper_width=0.08, mode="executing"))
+    after = public(store.status())
+    for a, b in ((before, after), (after, before), (after, after)):
+        patch = merge_patch.diff(a, b)
+        assert _rfc7386(_no_nulls(a), patch) == _no_nulls(b)
+        assert merge_patch.apply(_no_nulls(a), patch) == _no_nulls(b)
+    assert merge_patch.diff(after, after) == {}
+    patch = merge_patch.diff(before, after)
+    assert "class_colors" not in patch and "cell" not in patch  # what stood still is not sent
+    assert merge_patch.diff({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "c": 3}}) == {"a": {"c": 3}}  # members, not the whole part
+    assert merge_patch.diff({"a": 1, "b": 2}, {"a": 1}) == {"b": None}  # a member gone: null removes it
+    assert merge_patch.diff({"a": 1}, {"a": 1.0}) == {"a": 1.0}  # 1 and 1.0 are different JSON
+
+
+def test_the_event_stream_sends_retry_ids_and_deltas_and_a_snapshot_on_reconnect(panel):
+    """``retry:`` once, an ``id:`` on every event, the full status first, then merge patches that
+    rebuild the store's document; a reconnect with ``Last-Event-ID`` gets a full snapshot again
+    (but not the trials it already has). And the bytes: far fewer than a full document a time."""
+    import threading
+
+    client, store, probe, _, app = panel
+    store.on_grasp(_estimate(time.time_ns()))
+    store.on_tasker(TaskerState(stamp_ns=time.time_ns(), tick=1, operator="approach", trial_id="trial-1",
+                                logical_state={"has_obj": False, "hand_visible": True}))
+    probe.publish(topics.STATUS, ServiceStatus(stamp_ns=time.time_ns(), cell=probe.cell, service="camera_replay", pid=1,
+                                               uptime_s=1.0, state="playing", detail={"frame": 3, "frames": 30}),
+                  service="camera_replay")
+    assert wait_for(lambda: store.status().feed.state == "playing", 5)
+    moving = threading.Event()
+
+    def robot_moves():  # what changes five times a second and more on a running cell: the arm
+        i = 0
+        while not moving.wait(0.02):
+            i += 1
+            store.on_robot(RobotState(stamp_ns=time.time_ns(), q=(0.001 * i, -0.78, 0, -2.35, 0, 1.57, 0.78),
+                                      gripper_width=0.08, mode="executing", trajectory_id="t-1", trajectory_progress=i / 100))
+
+    mover = threading.Thread(target=robot_moves, daemon=True)
+    mover.start()
+    threading.Timer(1.5, moving.set).start()  # then it stands still, and the stream's last state must be the store's
+    text, took = _stream(store, app, 2.2)
+    mover.join(2)
+    events = _sse(text)
+    assert text.startswith("retry: ") and events[0].keys() == {"retry"} and int(events[0]["retry"]) > 0, text[:200]
+    assert sum("retry" in e for e in events) == 1  # once
+    rest = events[1:]
+    assert all(e.keys() == {"id", "event", "data"} for e in rest), rest[:3]
+    assert len({e["id"] for e in rest}) == len(rest), "one id per event"
+    kinds = [e["event"] for e in rest]
+    assert kinds[:2] == ["status", "trials"] and set(kinds[2:]) == {"status-patch"} and len(kinds) >= 6, kinds
+
+    full = json.loads(rest[0]["data"])
+    schema = app.openapi()["paths"]["/api/status"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    jsonschema.validate(full, {**schema, "components": app.openapi()["components"]}, cls=jsonschema.Draft202012Validator)
+    doc, sizes_full, versions = _no_nulls(full), [], [full["version"]]
+    for e in rest[2:]:
+        patch = json.loads(e["data"])
+        assert patch and "class_colors" not in patch and "cell" not in patch, patch  # only what changed
+        doc = _rfc7386(doc, patch)
+        versions.append(doc["version"])
+        sizes_full.append(len(json.dumps(_no_nulls(doc), separators=(",", ":"))))
+        assert e["id"].split(".")[1] == str(doc["version"]), (e["id"], doc["version"])  # the id names the state it leaves
+    assert versions == sorted(versions) and len(set(versions)) == len(versions)
+    now = _no_nulls(json.loads(client.get("/api/status").text))
+    assert doc["version"] == now["version"] == store.version  # the last patch left the page at the store's state
+    for part in ("robot", "tasker", "grasp", "feed", "timeline", "trial", "telemetry", "class_colors"):
+        assert doc.get(part) == now.get(part), part
+    assert [{k: v for k, v in h.items() if k != "heard_s_ago"} for h in doc["services"]] == \
+           [{k: v for k, v in h.items() if k != "heard_s_ago"} for h in now["services"]]
+
+    # the bytes: what a full document per update would have cost against what went
+    patches = sum(len(e["data"]) for e in rest[2:])
+    snapshot_bytes = sum(sizes_full)
+    print(f"\nSSE over {took:.1f} s: {len(rest) - 2} updates, {len(text) / took:.0f} B/s sent; "
+          f"a full document each time: {(snapshot_bytes + len(rest[0]['data'])) / took:.0f} B/s")
+    assert patches < 0.5 * snapshot_bytes, (patches, snapshot_bytes)  # here ~0.3: the services list comes whole (heard_s_ago)
+
+    # a reconnect: EventSource sends the last id back; a full snapshot again, the trials it has are not resent
+    again = _sse(_stream(store, app, 0.5, headers={"Last-Event-ID": rest[-1]["id"]})[0])
+    assert again[0].keys() == {"retry"} and [e["event"] for e in again[1:]][:1] == ["status"], again[:3]
+    assert "trials" not in [e["event"] for e in again[1:]]
+    assert _no_nulls(json.loads(again[1]["data"]))["version"] == store.version
+    # another process's id, or garbage: everything again
+    for stale in ("00000000.5.0", "garbage", ""):
+        kinds = [e.get("event") for e in _sse(_stream(store, app, 0.4, headers={"Last-Event-ID": stale})[0])[1:]]
+        assert kinds[:2] == ["status", "trials"], (stale, kinds)

@@ -12,6 +12,7 @@ import httpx
 import pytest
 
 from handover.services.classifier.model import DEFAULT_MODEL
+from handover.services.panel import merge_patch
 from handover.services.panel.bench import estop_latency
 from handover.shared import topics
 from handover.shared.bus import Bus, wait_for
@@ -22,17 +23,24 @@ TOKEN = "process-token"
 
 
 def read_events(url: str, n: int, timeout: float) -> list[tuple[str, dict]]:
-    """The first ``n`` events of the stream at ``url``."""
+    """The first ``n`` events of the stream at ``url``; a ``status-patch`` (RFC 7386 merge patch)
+    is applied to the last status and returned as the ``status`` document it makes."""
     out: list[tuple[str, dict]] = []
     with httpx.Client(timeout=timeout) as client, client.stream("GET", url) as r:
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
-        event = None
+        event, shown = None, None
         deadline = time.monotonic() + timeout
         for line in r.iter_lines():
             if line.startswith("event: "):
                 event = line[7:]
             elif line.startswith("data: "):
-                out.append((event, json.loads(line[6:])))
+                data = json.loads(line[6:])
+                if event == "status-patch":
+                    assert shown is not None, "a patch before the full status"
+                    event, data = "status", merge_patch.apply(shown, data)
+                if event == "status":
+                    shown = data
+                out.append((event, data))
                 if len(out) >= n:
                     break
             if time.monotonic() > deadline:

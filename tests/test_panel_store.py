@@ -323,7 +323,7 @@ def test_every_response_carries_the_security_headers():
         assert "frame-ancestors 'none'" in csp and "default-src 'none'" in csp
     page = responses[0].headers["content-security-policy"]
     assert "script-src 'self';" in page and "unsafe-inline" not in page
-    assert "cdn.jsdelivr.net" in responses[-1].headers["content-security-policy"]  # Swagger UI's own assets
+    assert "cdn.jsdelivr.net" not in responses[-1].headers["content-security-policy"]  # /docs is served offline
 
 
 def test_reads_need_the_token_beyond_loopback():

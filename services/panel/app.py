@@ -99,7 +99,9 @@ async def internal_error(request: Request, exc: Exception) -> JSONResponse:
 def create_app(store: PanelStore, outbox: Outbox, token: str, shutdown: threading.Event | None = None,
                clock: Callable[[], int] = time.time_ns) -> FastAPI:
     """The panel's HTTP surface over ``store`` (reads) and ``outbox`` (writes)."""
+    # docs_url/redoc_url off: FastAPI's pages load Swagger UI/ReDoc from a CDN; routers/page.py serves our own
     app = FastAPI(title="handover panel", version="1.0", description=DESCRIPTION, responses=HOST_REFUSAL,
+                  docs_url=None, redoc_url=None,
                   openapi_tags=[{"name": "health"}, {"name": "state"}, {"name": "control"}, {"name": "page"}])
     cfg = store.settings.panel
     auth.install(app, token, guard_reads=not is_loopback(cfg.host))

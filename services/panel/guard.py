@@ -9,11 +9,11 @@ default) plus ``panel.host`` itself, any port; anything else, or no Host at all,
 says why. ``0.0.0.0`` and ``::`` are never added: they are bind wildcards, not names a browser
 should reach the panel by.
 
-The headers. The page is one HTML file, one script and one style sheet, all under ``/static``
-and free of inline code, so the policy allows only the panel's own origin (:data:`PAGE_CSP`);
-FastAPI's ``/docs`` and ``/redoc`` load Swagger UI or ReDoc from a CDN with an inline starter
-script and get :data:`DOCS_CSP`. Every response, refusals included, says ``nosniff``, may not be
-framed (``X-Frame-Options: DENY`` and ``frame-ancestors 'none'``: no clickjacking of the
+The headers. The page and the API reference at ``/docs`` are HTML files with their scripts and
+style sheets under ``/static``, free of inline code and of anything from elsewhere (the docs
+render ``/openapi.json`` themselves, see ``routers/page.py``), so one policy for every response
+allows only the panel's own origin (:data:`PAGE_CSP`); no CDN is allowed anywhere. Every
+response, refusals included, says ``nosniff``, may not be framed (``X-Frame-Options: DENY`` and ``frame-ancestors 'none'``: no clickjacking of the
 buttons) and sends no referrer (a token in the page's ``#token=`` never leaves in one).
 
 This is plain ASGI middleware (no per-request task, no buffering) so the event stream and the
@@ -30,18 +30,11 @@ from handover.shared.settings import PanelSettings
 
 PAGE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
             "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
-DOCS_CSP = ("default-src 'none'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
-            "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net https://fonts.googleapis.com; "
-            "font-src https://fonts.gstatic.com; img-src 'self' data: https://fastapi.tiangolo.com https://cdn.redoc.ly; "
-            "connect-src 'self'; worker-src blob:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
-DOCS_PATHS = ("/docs", "/redoc")
 WILDCARDS = {"0.0.0.0", "::", ""}
 
 
-def _headers(path: str) -> list[tuple[bytes, bytes]]:
-    csp = DOCS_CSP if path.startswith(DOCS_PATHS) else PAGE_CSP
-    return [(b"content-security-policy", csp.encode()), (b"x-content-type-options", b"nosniff"),
-            (b"x-frame-options", b"DENY"), (b"referrer-policy", b"no-referrer")]
+HEADERS = [(b"content-security-policy", PAGE_CSP.encode()), (b"x-content-type-options", b"nosniff"),
+           (b"x-frame-options", b"DENY"), (b"referrer-policy", b"no-referrer")]
 
 
 def host_name(header: str) -> str:
@@ -83,7 +76,7 @@ class Guard:
     async def __call__(self, scope, receive, send):
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
-        extra = _headers(scope.get("path", ""))
+        extra = HEADERS
         host = next((v.decode("latin-1") for k, v in scope.get("headers", ()) if k == b"host"), None)
         why = None
         if host is None:

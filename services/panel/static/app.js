@@ -1,4 +1,5 @@
-// The panel page: plain JS over /api/status, /api/trials and the /api/events stream.
+// The panel page: plain JS over /api/status, /api/trials and the /api/events stream
+// (mergePatch comes from merge-patch.js, loaded first).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -55,7 +56,8 @@ function renderGrasp(s) {
   if (!e) { $("grasp-class").textContent = "no estimate"; bars.replaceChildren(); return; }
   $("grasp-side").textContent = `${e.side} hand`;
   $("grasp-class").textContent = e.status === "ok" ? e.label : e.status;
-  $("grasp-class").style.color = e.label ? classColors[e.label] || "" : "";
+  // the class colour marks the label's edge, not its text: most class colours are under 3:1 on white
+  $("grasp-class").style.borderLeftColor = e.label ? classColors[e.label] || "transparent" : "transparent";
   $("grasp-detail").textContent = e.status === "ok"
     ? `entropy ${fmt(e.entropy)} · ${e.n_points} points · ${fmt(e.latency_ms, 1)} ms` + (e.hand_has_obj ? " · holding" : "")
     : e.reason;
@@ -134,12 +136,20 @@ async function send(action) {
   } catch (err) { out.textContent = `${action} failed: ${err}`; }
 }
 
+// The stream sends the full status first on every connection (a reconnect included), then only
+// merge patches against it: `shown` is the document the patches apply to.
+let shown = null;
 function connect() {
   const live = $("live");
   const es = new EventSource("/api/events");
   es.addEventListener("open", () => { live.textContent = "live"; live.className = "pill on"; });
   es.addEventListener("error", () => { live.textContent = "reconnecting"; live.className = "pill off"; });
-  es.addEventListener("status", (ev) => renderStatus(JSON.parse(ev.data)));
+  es.addEventListener("status", (ev) => { shown = JSON.parse(ev.data); renderStatus(shown); });
+  es.addEventListener("status-patch", (ev) => {
+    if (shown === null) return; // cannot happen: the panel sends the full document first
+    shown = mergePatch(shown, JSON.parse(ev.data));
+    renderStatus(shown);
+  });
   es.addEventListener("trials", (ev) => renderTrials(JSON.parse(ev.data)));
 }
 
