@@ -2,61 +2,215 @@
 # `docker compose -p handover up` builds the image and starts everything; the panel is on
 # http://localhost:${PANEL_HOST_PORT:-8080}. Services join the bus through the router
 # (Docker networks carry no multicast, so scouting is off and the endpoint is explicit).
+#
+# Access control (docs/architecture.md, "Who may say what"): the one-shot `bus-keys` job
+# generates one password per service on first use (kept in volumes across restarts) and the
+# router's configuration with the ACL generated from shared/topics.py. zenohd refuses every
+# connection without valid credentials; each service joins as a client, as its own user, and
+# sees only its own password (its own volume).
+#
+# Hardening (issue 16): every container has a read-only root (a small /tmp in memory; the
+# panel's ledger and token on their own volume), drops every capability (bus-keys keeps CHOWN
+# to hand the password files over), may not gain privileges, and has memory, CPU and process
+# limits. Memory limits are at least twice the peak RSS each service reached under
+# `handover demo --no-telemetry --loop` (tests/test_deploy.py, MEASURED_PEAK_MIB); CPU: each
+# service is one busy thread (one BLAS thread, handover.shared.cpu), the classifier two (its
+# onnxruntime intra-op thread), so a cap costs a healthy service nothing and keeps a runaway
+# one from starving the others.
+#
+# Images: the router comes from ${ZENOH_IMAGE}, the services' base from ${PYTHON_IMAGE} (a
+# build argument). Both default to a tag; set them to `name:tag@sha256:<digest>` to pin one image.
+#
+# Telemetry: the image leaves rerun out (about 660 MB); WITH_TELEMETRY=true builds it in.
+
+x-build: &build
+  context: .
+  args:
+    PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim}
+    TELEMETRY: ${WITH_TELEMETRY:-false}
+
+x-hardened: &hardened
+  read_only: true
+  tmpfs:
+    - /tmp:size=16m
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
+  # Threads count too: a service runs 11 on 2 cores, but numpy's and scipy's OpenBLAS each
+  # start one per host core at import (before handover.shared.cpu limits them), so room for big hosts.
+  pids_limit: 1024
+
+# Healthy: this container's own service (HANDOVER_BUS__USER) published its heartbeat
+# (`status/<user>`, every HANDOVER_HEARTBEAT_S) through the router within three periods. Its
+# first one follows the service's setup (model loaded, planner built), so it also says "up";
+# it joins as the service's own user with the password the container already holds. A router
+# that is down turns every service unhealthy, which is the router's health check too.
+x-heartbeat-probe: &heartbeat-probe
+  test:
+    - CMD
+    - python
+    - -c
+    - |
+      import sys
+      from handover.shared import topics
+      from handover.shared.bus import Bus
+      from handover.shared.settings import Settings
+      s = Settings()
+      with Bus(s, s.bus.user) as bus:
+          sys.exit(0 if bus.latest(topics.STATUS, s.bus.user).take(3 * s.heartbeat_s) else 1)
+  interval: 30s
+  timeout: 10s
+  start_period: 60s
+  retries: 3
 
 x-handover: &handover
+  <<: *hardened
   image: handover:latest
-  build: .
+  build: *build
   restart: unless-stopped
   init: true
   stop_grace_period: 5s
+  mem_limit: 512m
+  cpus: 1.0
+  healthcheck: *heartbeat-probe
   depends_on:
-    - zenohd
+    zenohd:
+      condition: service_started
+    bus-keys:
+      condition: service_completed_successfully
   environment: &handover-env
     HANDOVER_CELL: ${HANDOVER_CELL:-cell0}
     HANDOVER_LOG_LEVEL: ${HANDOVER_LOG_LEVEL:-INFO}
-    HANDOVER_BUS__MODE: peer
+    HANDOVER_BUS__MODE: client
     HANDOVER_BUS__CONNECT: '["tcp/zenohd:7447"]'
     HANDOVER_BUS__MULTICAST_SCOUTING: "false"
+    HANDOVER_BUS__PASSWORD_FILE: /run/handover-bus/password
 
 services:
+  bus-keys:
+    <<: *hardened
+    image: handover:latest
+    build: *build
+    restart: "no"
+    user: "0:0"  # fresh volumes belong to root; the password files are handed to the image's user
+    cap_add: [CHOWN]  # ... which takes chown; every other capability stays dropped
+    mem_limit: 256m
+    cpus: 1.0
+    command: ["python", "-m", "handover.shared.access", "compose", "--out", "/keys", "--owner", "1000:1000"]
+    environment:
+      HANDOVER_CELL: ${HANDOVER_CELL:-cell0}
+    volumes:
+      - bus-router:/keys/router
+      - bus-camera_replay:/keys/camera_replay
+      - bus-classifier:/keys/classifier
+      - bus-planner:/keys/planner
+      - bus-tasker:/keys/tasker
+      - bus-robot_sim:/keys/robot_sim
+      - bus-panel:/keys/panel
+
   zenohd:
-    image: eclipse/zenoh:1.10.2
+    <<: *hardened
+    image: ${ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     restart: unless-stopped
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    mem_limit: 256m
+    cpus: 1.0
+    depends_on:
+      bus-keys:
+        condition: service_completed_successfully
+    command: ["-c", "/keys/router.json5", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    volumes:
+      - bus-router:/keys:ro
+    # Host tools (`handover status`, a recorder) join here as the `cli` user; loopback only,
+    # since nothing on the bus is encrypted.
+    ports:
+      - "127.0.0.1:${ZENOH_HOST_PORT:-7447}:7447"
 
   camera_replay:
     <<: *handover
+    mem_limit: 256m
     command: ["python", "-m", "handover.services.camera_replay"]
     environment:
       <<: *handover-env
+      HANDOVER_BUS__USER: camera_replay
       HANDOVER_REPLAY__FILE: ${HANDOVER_REPLAY__FILE:-/app/data/hold-pinch-side.mcap}
       HANDOVER_REPLAY__LOOP: "true"
+    volumes:
+      - bus-camera_replay:/run/handover-bus:ro
 
   classifier:
     <<: *handover
+    cpus: 2.0
     command: ["python", "-m", "handover.services.classifier"]
     environment:
       <<: *handover-env
+      HANDOVER_BUS__USER: classifier
       HANDOVER_CLASSIFIER__MODEL: /app/models/grasp_pointnet2.onnx
+    volumes:
+      - bus-classifier:/run/handover-bus:ro
 
   planner:
     <<: *handover
     command: ["python", "-m", "handover.services.planner"]
+    environment:
+      <<: *handover-env
+      HANDOVER_BUS__USER: planner
+    volumes:
+      - bus-planner:/run/handover-bus:ro
 
   tasker:
     <<: *handover
     command: ["python", "-m", "handover.services.tasker"]
+    environment:
+      <<: *handover-env
+      HANDOVER_BUS__USER: tasker
+    volumes:
+      - bus-tasker:/run/handover-bus:ro
 
   robot_sim:
     <<: *handover
+    mem_limit: 320m
     command: ["python", "-m", "handover.services.robot_sim"]
+    environment:
+      <<: *handover-env
+      HANDOVER_BUS__USER: robot_sim
+    volumes:
+      - bus-robot_sim:/run/handover-bus:ro
 
   panel:
     <<: *handover
+    mem_limit: 320m
     command: ["python", "-m", "handover.services.panel"]
+    # The panel answers /healthz itself (the process serves HTTP). Not /readyz: that waits for
+    # the other services, and a panel is no less alive while the planner restarts.
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - |
+          import os, urllib.request
+          urllib.request.urlopen(f"http://127.0.0.1:{os.environ['HANDOVER_PANEL__PORT']}/healthz", timeout=5)
+      interval: 30s
+      timeout: 10s
+      start_period: 60s
+      retries: 3
     environment:
       <<: *handover-env
+      HANDOVER_BUS__USER: panel
       HANDOVER_PANEL__HOST: 0.0.0.0
       HANDOVER_PANEL__PORT: "8080"
+      HANDOVER_CACHE_DIR: /var/lib/handover  # the trial ledger and the token file (runs/)
+    volumes:
+      - bus-panel:/run/handover-bus:ro
+      - panel-data:/var/lib/handover
     ports:
       - "127.0.0.1:${PANEL_HOST_PORT:-8080}:8080"
+
+volumes:
+  bus-router:
+  bus-camera_replay:
+  bus-classifier:
+  bus-planner:
+  bus-tasker:
+  bus-robot_sim:
+  bus-panel:
+  panel-data:

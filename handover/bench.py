@@ -277,10 +277,11 @@ def handoversim_outcome(world: ClosedLoopWorld, goal: GoalWatch, start: float, t
     return "timeout", round(timeout_s, 2)
 
 
-def jobs(methods, conditions, trials: int, seed: int) -> list[Job]:
+def jobs(methods, conditions, trials: int, seed: int, first: int = 0) -> list[Job]:
     """Every (method, condition, trial) with the same persons for every method: trial i of a
-    condition is the same subject, grasp and behaviour whichever method meets it."""
-    return [Job(m, c, i, seed) for c in conditions for i in range(trials) for m in methods]
+    condition is the same subject, grasp and behaviour whichever method meets it. Trials
+    ``first`` to ``first + trials - 1``."""
+    return [Job(m, c, i, seed) for c in conditions for i in range(first, first + trials) for m in methods]
 
 
 _ENGINES: Engines | None = None

@@ -25,7 +25,7 @@ import numpy as np
 
 from handover.bench import DEFAULT_OPTIONS, EXTRA_S, BenchOptions, GoalWatch, Job, jobs, result_row
 from handover.launcher import Launcher, await_alive, joining, section_env, supervise
-from handover.shared import topics
+from handover.shared import access, topics
 from handover.shared.bus import Bus, wait_for
 from handover.shared.health import HealthMonitor
 from handover.shared.messages import Control, RobotState, TrialRecord
@@ -73,18 +73,23 @@ class _Inputs:
 
 def run_distributed(methods, conditions, trials: int, seed: int, options: BenchOptions = DEFAULT_OPTIONS,
                     settings: Settings | None = None, progress: Callable[[dict], None] | None = None,
-                    log: Callable[[str], None] | None = None, camera_hz: float = CAMERA_HZ) -> dict:
-    """Run the jobs one after another through the real processes; rows and meta as run_bench."""
+                    log: Callable[[str], None] | None = None, camera_hz: float = CAMERA_HZ, first: int = 0) -> dict:
+    """Run the jobs one after another through the real processes; rows and meta as run_bench
+    (trials ``first`` on, as ``bench.jobs``)."""
     settings = settings or Settings()
     say = log or (lambda _m: None)
-    todo = jobs(methods, conditions, trials, seed)
+    todo = jobs(methods, conditions, trials, seed, first)
     launcher = Launcher(settings, LOOP, env=_env(settings, options))
     stop = threading.Event()
     rows: list[dict] = []
     t_start = time.perf_counter()
     runner = supervise(launcher, stop)
     try:
-        with Bus(joining(settings, list(launcher.endpoints.values())), "bench") as bus:
+        peers = list(launcher.endpoints.values())
+        # two identities on the closed bus (shared/access.py): the operator (cli) sets the method,
+        # the simulated world stands in for the camera (camera_replay) and publishes what it would
+        with Bus(joining(settings, peers), "bench") as bus, \
+                Bus(joining(access.as_user(settings, "camera_replay"), peers), "bench-camera") as camera:
             health = HealthMonitor(bus)
             inputs = _Inputs(bus)
             say(f"starting {', '.join(LOOP)}")
@@ -92,7 +97,7 @@ def run_distributed(methods, conditions, trials: int, seed: int, options: BenchO
             if not wait_for(lambda: inputs.robot is not None, 10.0):
                 raise RuntimeError("robot_sim publishes no RobotState")
             for job in todo:
-                row = _trial(bus, inputs, job, options, settings, camera_hz, say)
+                row = _trial(bus, camera, inputs, job, options, settings, camera_hz, say)
                 rows.append(row)
                 if progress is not None:
                     progress(row)
@@ -121,7 +126,7 @@ def _at_home(robot: RobotState | None) -> bool:
         and not robot.gripper_holding
 
 
-def _trial(bus: Bus, inputs: _Inputs, job: Job, options: BenchOptions, settings: Settings, camera_hz: float,
+def _trial(bus: Bus, camera: Bus, inputs: _Inputs, job: Job, options: BenchOptions, settings: Settings, camera_hz: float,
            say: Callable[[str], None]) -> dict:
     world = ClosedLoopWorld(job.condition, job.seed, job.index, frame_hz=camera_hz, cell=settings.cell)
     bus.publish(topics.CONTROL, Control(stamp_ns=time.time_ns(), cell=settings.cell, action="set_method", method=job.method))
@@ -130,8 +135,8 @@ def _trial(bus: Bus, inputs: _Inputs, job: Job, options: BenchOptions, settings:
     seq = 0
     while time.monotonic() < deadline and not (_at_home(inputs.robot) and not inputs.trial_id):
         world.update(0.0, inputs.robot)
-        bus.publish(topics.TRUTH, world.truth(time.time_ns()))
-        _publish_frame(bus, world, seq)
+        camera.publish(topics.TRUTH, world.truth(time.time_ns()))
+        _publish_frame(camera, world, seq)
         seq += 1
         time.sleep(1.0 / camera_hz)
     if not _at_home(inputs.robot):
@@ -149,12 +154,12 @@ def _trial(bus: Bus, inputs: _Inputs, job: Job, options: BenchOptions, settings:
         t = time.monotonic() - t0
         robot = inputs.robot
         world.update(t, robot)
-        bus.publish(topics.TRUTH, world.truth(time.time_ns()))
+        camera.publish(topics.TRUTH, world.truth(time.time_ns()))
         if robot is not None:
             world.check_contact(t, robot.q, robot.gripper_width)
             goal.observe(t, robot.object_attached and world.let_go(t), robot.object_position)
         if t >= next_frame:
-            _publish_frame(bus, world, seq)
+            _publish_frame(camera, world, seq)
             seq += 1
             next_frame += 1.0 / camera_hz
         with inputs.lock:

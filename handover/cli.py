@@ -134,8 +134,8 @@ def _status_rows(settings: Settings, wait_s: float) -> list[dict]:
     from handover.shared.bus import Bus
     from handover.shared.health import HealthMonitor
 
-    if not settings.bus.connect:
-        settings = joining(settings, endpoints(settings.launcher.base_port).values())
+    # the launcher's router (or the one --connect names) admits clients with credentials only
+    settings = joining(settings, settings.bus.connect or endpoints(settings.launcher.base_port).values())
     with Bus(settings, "status-cli") as bus:
         monitor = HealthMonitor(bus)
         time.sleep(wait_s)
@@ -191,7 +191,16 @@ def status(
     as_json: JsonOpt = False,
 ) -> None:
     """Who is alive (liveliness tokens) and each service's last heartbeat."""
-    rows = _status_rows(_settings(cell, base_port, connect), wait)
+    from handover.shared.bus import BusError
+
+    try:
+        rows = _status_rows(_settings(cell, base_port, connect), wait)
+    except BusError as exc:  # no router to join: nothing is up (or the endpoint or password is wrong)
+        if as_json:
+            print(json.dumps({"services": [], "error": str(exc)}))
+        stderr().print(f"no bus to join: {exc}")
+        stderr().print("start the services with `handover up` (or check --cell and --connect)")
+        raise typer.Exit(1) from None
     if as_json:
         print(json.dumps({"services": rows}))
     else:

@@ -17,6 +17,7 @@ the blueprint beside it (``.rbl``). ``telemetry=False`` runs without rerun at al
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import signal
@@ -154,6 +155,10 @@ def run_demo(
         "HANDOVER_TELEMETRY__SINK": "off",
     }
     proxy = None
+    if telemetry and importlib.util.find_spec("rerun") is None:
+        # rerun-sdk is the `telemetry` extra (pip install 'handover[telemetry]'): a plain install runs without it
+        console.print("[yellow]rerun-sdk is not installed (pip install 'handover[telemetry]'): running without telemetry[/]")
+        telemetry = False
     if telemetry:
         from handover.world.episodes import cache_dir
 

@@ -1,8 +1,12 @@
 """``handover up``: every service as its own OS process on loopback, restarted when it crashes.
 
-Topology: service *i* listens on ``tcp/127.0.0.1:<base_port + i>`` and connects to every other
-service's port, a full peer mesh with explicit endpoints and no multicast (the same rules the
-tests follow). A restarted service comes back on its own port and reconnects to the others.
+Topology: a star. The launcher holds the bus router (:class:`handover.shared.access.Router`): it
+listens on ``tcp/127.0.0.1:<base_port + i>`` for each service *i*, admits only the users of the
+credentials file (generated on first use under the cache folder, mode 600) and enforces the ACL
+generated from the topic table. Service *i* joins it as a Zenoh client on its own port, as its
+own user, and listens nowhere; a CLI joins the same way as the ``cli`` user (:func:`joining`).
+Why not the peer mesh of before: docs/architecture.md, "Who may say what". A restarted service
+reconnects to the router, which lives as long as the launcher.
 
 Supervision: a child that exits while the launcher is not stopping is restarted after a
 back-off that doubles on each consecutive crash (``backoff_initial_s`` up to ``backoff_max_s``)
@@ -26,9 +30,10 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from handover.shared import access
 from handover.shared.bus import wait_for
 from handover.shared.settings import Settings
-from handover.shared.topics import SERVICES
+from handover.shared.topics import CLI, SERVICES
 
 if TYPE_CHECKING:
     from handover.shared.health import HealthMonitor
@@ -43,8 +48,11 @@ def endpoints(base_port: int, services: tuple[str, ...] = SERVICES, host: str = 
 
 
 def joining(settings: Settings, peers) -> Settings:
-    """Settings for one more peer (a CLI, a watcher) that connects to ``peers`` and listens nowhere."""
-    return settings.model_copy(update={"bus": settings.bus.model_copy(update={"connect": list(peers), "listen": []})})
+    """Settings for one more session (a CLI, a watcher) that joins the launcher's router at
+    ``peers`` as a client, listening nowhere, as the ``cli`` user (its password from the
+    credentials file, generated on first use) unless ``settings.bus`` already names a user."""
+    bus = settings.bus.model_copy(update={"connect": list(dict.fromkeys(peers)), "listen": [], "mode": "client"})
+    return access.as_user(settings.model_copy(update={"bus": bus}), CLI)
 
 
 def section_env(sections: dict, log_level: str) -> dict[str, str]:
@@ -60,7 +68,10 @@ class StartupError(RuntimeError):
 
 
 def supervise(launcher: Launcher, stop: threading.Event) -> threading.Thread:
-    """Run ``launcher`` on a daemon thread until ``stop`` is set (it then stops every child)."""
+    """Run ``launcher`` on a daemon thread until ``stop`` is set (it then stops every child).
+    The router opens here, before the thread: a caller that joins the bus right after (a
+    client, which needs its router at once) finds it listening."""
+    launcher.open_router()
     runner = threading.Thread(target=launcher.run, args=(stop,), daemon=True, name="launcher")
     runner.start()
     return runner
@@ -120,23 +131,36 @@ class Launcher:
         self.children: dict[str, Child] = {}
         self._stopping = threading.Event()
         self._lock = threading.Lock()
+        self.credentials = access.credentials_path(settings)
+        passwords = access.ensure_credentials(self.credentials)
+        self._router: access.Router | None = None
         extra = dict(env or {})
         for name in services:
             env = {k: v for k, v in os.environ.items() if not any(k.startswith(x + "__") for x in extra)}
             env.update(extra)
             env.update(
                 HANDOVER_CELL=settings.cell,
-                HANDOVER_BUS__MODE="peer",
-                HANDOVER_BUS__LISTEN=f'["{self.endpoints[name]}"]',
-                HANDOVER_BUS__CONNECT="[" + ",".join(f'"{e}"' for n, e in self.endpoints.items() if n != name) + "]",
+                HANDOVER_BUS__MODE="client",
+                HANDOVER_BUS__LISTEN="[]",
+                HANDOVER_BUS__CONNECT=f'["{self.endpoints[name]}"]',
                 HANDOVER_BUS__MULTICAST_SCOUTING="false",
+                HANDOVER_BUS__USER=name,
+                HANDOVER_BUS__PASSWORD=passwords[name],
                 PYTHONUNBUFFERED="1",
             )
             self.children[name] = Child(name, [python, "-m", f"handover.services.{name}"], env, backoff=self.cfg.backoff_initial_s)
 
     # -- lifecycle -----------------------------------------------------------------------------
 
+    def open_router(self) -> None:
+        """Open the router (or share the one another launcher of this process holds); once."""
+        if self._router is None:
+            self._router = access.Router.acquire(self.settings.cell, list(self.endpoints.values()), self.credentials)
+
     def start(self) -> None:
+        """Open the router (or share the one another launcher of this process holds), then start
+        every child; AccessError when the router cannot listen (another ``handover up``?)."""
+        self.open_router()
         for child in self.children.values():
             self._spawn(child)
 
@@ -192,6 +216,9 @@ class Launcher:
                     log.warning("pid %d ignored SIGTERM; killing it", p.pid)
                     p.kill()
                     p.wait()
+            if self._router is not None:
+                self._router.release()
+                self._router = None
             log.info("all services stopped")
 
     def pids(self) -> dict[str, int | None]:

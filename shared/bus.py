@@ -26,7 +26,7 @@ from typing import Any
 
 import zenoh
 
-from handover.shared import topics
+from handover.shared import access, topics
 from handover.shared.codec import DecodeError, decode, encode
 from handover.shared.messages import Message
 from handover.shared.settings import BusSettings, Settings
@@ -39,7 +39,10 @@ class BusError(RuntimeError):
 
 
 def zenoh_config(bus: BusSettings) -> zenoh.Config:
-    """The Zenoh configuration for these settings (explicit endpoints, no surprises)."""
+    """The Zenoh configuration for these settings (explicit endpoints, no surprises). With
+    ``bus.user`` set the session authenticates as that user (:mod:`handover.shared.access`): the
+    routers of ``handover up`` and compose refuse a connection without valid credentials. A user
+    without a password raises :class:`~handover.shared.access.AccessError`, saying what to set."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(bus.mode))
     conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
@@ -48,6 +51,9 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     conf.insert_json5("connect/exit_on_failure", "false")
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
     conf.insert_json5("scouting/gossip/enabled", json.dumps(bus.gossip_scouting))
+    auth = access.usrpwd(bus)
+    if auth is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
     return conf
 
 
@@ -148,7 +154,12 @@ class Bus:
         self.cell = settings.cell
         self.service = service
         self.counters = counters or Counters()
-        self._session = zenoh.open(zenoh_config(settings.bus))
+        try:
+            self._session = zenoh.open(zenoh_config(settings.bus))
+        except zenoh.ZError as exc:  # a client that reaches no router: say where and as whom
+            who = f" as {settings.bus.user}" if settings.bus.user else " without credentials"
+            raise BusError(f"{service} cannot join the bus at {', '.join(settings.bus.connect) or '(no endpoint)'}{who}: {exc} "
+                           "(is the router up, and are the credentials right?)") from None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._keep: list[Any] = []  # subscribers, queryables, tokens: alive as long as the bus
         self._lock = threading.Lock()

@@ -163,4 +163,11 @@ def service_main(name: str, setup: Setup | None = None, argv: list[str] | None =
         return 2
     for line in unknown_settings(os.environ):
         print(f"{prog}: warning: {line}", file=sys.stderr)
-    return run_service(name, settings, setup)
+    from handover.shared.bus import BusError
+    from handover.shared.telemetry import TelemetryError
+
+    try:
+        return run_service(name, settings, setup)
+    except (BusError, TelemetryError) as exc:  # no bus to join, telemetry that cannot run: one line, no traceback
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1

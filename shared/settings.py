@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from handover.shared.messages import CELL_PATTERN, Method
@@ -35,6 +35,27 @@ class BusSettings(Section):
     multicast_scouting: bool = False
     gossip_scouting: bool = True
     connect_timeout_s: float = Field(default=1.0, gt=0)
+    user: str | None = Field(
+        default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$",
+        description="the bus user this process authenticates as (Zenoh user/password auth, docs/architecture.md 'Who may say "
+        "what'); unset: no credentials, which `handover up`'s and compose's routers refuse. The launcher and compose set it",
+    )
+    password: str | None = Field(default=None, repr=False, min_length=1, description="that user's bus password (or password_file)")
+    password_file: Path | None = Field(default=None, description="a file holding that user's bus password (compose mounts one per service)")
+    credentials_file: Path | None = Field(
+        default=None,
+        description="`handover up`'s user:password dictionary, one generated password per service and the CLI, written on first "
+        "use (mode 600); default <cache_dir>/bus/credentials",
+    )
+
+    @model_validator(mode="after")
+    def _user_has_a_password(self) -> BusSettings:
+        """A user without a password would start and then be refused by the router in silence: say so at start."""
+        if self.user is not None and not self.password and self.password_file is None:
+            raise ValueError(f"bus user {self.user!r} has no password: set HANDOVER_BUS__PASSWORD or HANDOVER_BUS__PASSWORD_FILE")
+        if self.password_file is not None and not self.password_file.is_file():
+            raise ValueError(f"bus.password_file {self.password_file} is not a file")
+        return self
 
 
 class PanelSettings(Section):

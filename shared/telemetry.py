@@ -438,12 +438,20 @@ def approach_cone(apex_far: np.ndarray, tip: np.ndarray, half_angle: float, n: i
     return strips
 
 
+class TelemetryError(ValueError):
+    """Telemetry is asked for but cannot run as configured; the message says why and what to do."""
+
+
 def open_telemetry(settings: Settings, service: str) -> Telemetry:
     """This process's telemetry, per ``settings.telemetry``; off: a disabled one (no rerun)."""
     cfg = settings.telemetry
     if cfg.sink == "off":
         return Telemetry(service)
-    import rerun as rr
+    try:
+        import rerun as rr
+    except ImportError:  # the `telemetry` extra: a service image leaves it out unless built with it
+        raise TelemetryError(f"telemetry.sink is {cfg.sink} but rerun-sdk is not installed: "
+                         "pip install 'handover[telemetry]', or set HANDOVER_TELEMETRY__SINK=off") from None
 
     rec = rr.RecordingStream(cfg.application_id, recording_id=recording_id(settings))
     if cfg.sink == "grpc":

@@ -3,6 +3,10 @@
 Everything lives under ``handover/<cell>/``. Each topic is bound to the one message type that
 travels on it, so a publisher cannot put the wrong type on a key and a subscriber knows what
 to decode. Per-service keys (liveliness tokens, heartbeats) end in the service's name.
+
+Each topic also names who may publish on it (for a queryable: who may serve it, and who may ask
+it). :mod:`handover.shared.access` turns exactly these annotations into the bus's access-control
+list, so the table below is the one place that says who may say what.
 """
 
 from __future__ import annotations
@@ -16,6 +20,10 @@ ROOT = "handover"
 SERVICES: tuple[str, ...] = ("camera_replay", "classifier", "planner", "tasker", "robot_sim", "panel")
 """The six processes of the system, in start order (``python -m handover.services.<name>``)."""
 
+CLI = "cli"
+"""The bus user of the command line (``handover status``, ``demo``, ``run``, its control): not a service,
+but one of the few that may steer the robot."""
+
 
 @dataclass(frozen=True)
 class Topic:
@@ -27,6 +35,11 @@ class Topic:
     """True when the key ends in ``/<service>`` (heartbeats)."""
     reply: type[m.Message] | None = None
     """For a queryable: the type of its replies (the asker decodes them as this)."""
+    publishers: tuple[str, ...] = ()
+    """Who may put on the key (for a queryable: who may serve it and reply); a per-service
+    topic needs none: each service publishes only its own key."""
+    askers: tuple[str, ...] = ()
+    """For a queryable: who may send it requests."""
 
     def key(self, cell: str, service: str | None = None) -> str:
         """The full key; for a per-service topic, ``service=None`` gives the ``*`` wildcard."""
@@ -37,19 +50,25 @@ class Topic:
         return f"{ROOT}/{cell}/{self.name}"
 
 
-DEPTH = Topic("camera/depth", m.DepthFrame)
-CAMERA_INFO = Topic("camera/info", m.CameraInfo)
-BODY = Topic("body", m.BodyFrame)
-TRUTH = Topic("truth", m.Truth)
-GRASP = Topic("grasp", m.GraspEstimate)
-PLAN = Topic("planner/plan", m.PlanRequest, reply=m.PlanResult)
+DEPTH = Topic("camera/depth", m.DepthFrame, publishers=("camera_replay",))
+CAMERA_INFO = Topic("camera/info", m.CameraInfo, publishers=("camera_replay",))
+BODY = Topic("body", m.BodyFrame, publishers=("camera_replay",))
+TRUTH = Topic("truth", m.Truth, publishers=("camera_replay",))
+GRASP = Topic("grasp", m.GraspEstimate, publishers=("classifier",))
+PLAN = Topic("planner/plan", m.PlanRequest, reply=m.PlanResult, publishers=("planner",), askers=("tasker", CLI))
 """A queryable: PlanRequest in, PlanResult back."""
-ROBOT_STATE = Topic("robot/state", m.RobotState)
-ROBOT_COMMAND = Topic("robot/command", m.RobotCommand)
-TASKER_STATE = Topic("tasker/state", m.TaskerState)
-CONTROL = Topic("control", m.Control)
-TRIAL = Topic("trial", m.TrialRecord)
+ROBOT_STATE = Topic("robot/state", m.RobotState, publishers=("robot_sim",))
+ROBOT_COMMAND = Topic("robot/command", m.RobotCommand, publishers=("tasker", "panel", CLI))
+"""Moves the arm: only the executive, the operator's panel and the CLI's control."""
+TASKER_STATE = Topic("tasker/state", m.TaskerState, publishers=("tasker",))
+CONTROL = Topic("control", m.Control, publishers=("panel", CLI))
+"""Steers the executive (start, estop, reset...): only the panel and the CLI's control."""
+TRIAL = Topic("trial", m.TrialRecord, publishers=("tasker",))
 STATUS = Topic("status", m.ServiceStatus, per_service=True)
+
+TOPICS: tuple[Topic, ...] = (DEPTH, CAMERA_INFO, BODY, TRUTH, GRASP, PLAN, ROBOT_STATE, ROBOT_COMMAND, TASKER_STATE, CONTROL, TRIAL,
+                             STATUS)
+"""Every topic of the system (the access-control list is generated from this)."""
 
 
 def alive_key(cell: str, service: str | None = None) -> str:

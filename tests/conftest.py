@@ -82,3 +82,20 @@ def bus_pair(cell):
     yield a, b
     b.close()
     a.close()
+
+
+@pytest.fixture
+def empty_router(tmp_path):
+    """A bus router with access control and no service on it, as ``handover up`` holds one: a
+    CLI joins it (cell ``nobody``, credentials under ``tmp_path``) and finds no one alive.
+    Yields (endpoint, the HANDOVER_CACHE_DIR to give the CLI)."""
+    from handover.shared import access
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    path = access.credentials_path(Settings(cache_dir=tmp_path))
+    access.ensure_credentials(path)
+    router = access.Router.acquire("nobody", [endpoint], path)
+    try:
+        yield endpoint, str(tmp_path)
+    finally:
+        router.release()

@@ -1,6 +1,7 @@
 """The `handover` CLI: every command explains itself; the bus bench runs on the real path."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -18,8 +19,9 @@ def _commands(group, prefix=()):
             yield from _commands(cmd, prefix + (name,))
 
 
-def handover(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "handover.cli", *args], capture_output=True, text=True, timeout=timeout)
+def handover(*args, timeout=60, env=None):
+    return subprocess.run([sys.executable, "-m", "handover.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          env=None if env is None else {**os.environ, **env})
 
 
 @pytest.mark.parametrize("path", [p for p, _ in _commands(get_command(app))], ids=lambda p: " ".join(p))
@@ -32,12 +34,14 @@ def test_every_command_has_help(path):
     assert out.returncode == 0 and "Usage" in out.stdout
 
 
-def test_status_with_nothing_up_says_so_and_fails():
-    out = handover("status", "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait", "0.3", "--json", "--cell", "nobody")
+def test_status_with_nothing_up_says_so_and_fails(tmp_path):
+    port = free_port()
+    out = handover("status", "--connect", f"tcp/127.0.0.1:{port}", "--wait", "0.3", "--json", "--cell", "nobody",
+                   env={"HANDOVER_CACHE_DIR": str(tmp_path)})
     assert out.returncode == 1
-    rows = json.loads(out.stdout)["services"]
-    assert [r["service"] for r in rows][:6] == ["camera_replay", "classifier", "planner", "tasker", "robot_sim", "panel"]
-    assert not any(r["alive"] for r in rows)
+    got = json.loads(out.stdout)
+    assert got["services"] == [] and f"tcp/127.0.0.1:{port}" in got["error"]  # no router there to join
+    assert "no bus to join" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_bus_bench_json_runs_the_real_path():
@@ -96,13 +100,14 @@ def test_flags_read_as_flags():
     assert line.split("--json", 1)[1].split()[0] == "Print"  # the help text follows the flag directly
 
 
-def test_json_is_a_flag():
+def test_json_is_a_flag(empty_router):
     from typer.testing import CliRunner
 
-    args = ["status", "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait", "0.2", "--cell", "nobody"]
-    r = CliRunner().invoke(app, [*args, "--json"])
+    endpoint, cache = empty_router
+    args = ["status", "--connect", endpoint, "--wait", "0.2", "--cell", "nobody"]
+    r = CliRunner().invoke(app, [*args, "--json"], env={"HANDOVER_CACHE_DIR": cache})
     assert r.exit_code == 1  # nobody alive; the result is still JSON on stdout
     assert json.loads(r.stdout)["services"]
     assert "no service is alive" in r.stderr
-    r = CliRunner().invoke(app, [*args, "--json", "true"])
+    r = CliRunner().invoke(app, [*args, "--json", "true"], env={"HANDOVER_CACHE_DIR": cache})
     assert r.exit_code == 2 and "true" in r.stderr  # a flag takes no value: a usage error that names it

@@ -15,19 +15,21 @@ import subprocess
 import sys
 
 from handover.shared.topics import SERVICES
-from tests.conftest import free_port
 
 ELLIPSIS = "\u2026"
 
 
-def handover(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+def handover(*args: str, timeout: float = 60, cache: str | None = None) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES", "FORCE_COLOR", "TTY_COMPATIBLE")}
+    if cache is not None:
+        env["HANDOVER_CACHE_DIR"] = cache
     return subprocess.run([sys.executable, "-m", "handover.cli", *args], stdin=subprocess.DEVNULL, capture_output=True,
                           text=True, timeout=timeout, env=env)
 
 
-def test_a_piped_table_keeps_every_cell_whole():
-    out = handover("status", "--connect", f"tcp/127.0.0.1:{free_port()}", "--wait", "0.2", "--cell", "nobody")
+def test_a_piped_table_keeps_every_cell_whole(empty_router):
+    endpoint, cache = empty_router
+    out = handover("status", "--connect", endpoint, "--wait", "0.2", "--cell", "nobody", cache=cache)
     assert out.returncode == 1
     assert ELLIPSIS not in out.stdout, out.stdout
     header = next(ln for ln in out.stdout.splitlines() if "service" in ln and "alive" in ln)

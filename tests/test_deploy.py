@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -31,9 +32,13 @@ def compose() -> dict:
     return yaml.safe_load(out.stdout)
 
 
+NOT_SERVICES = ("zenohd", "bus-keys")
+"""The router and the one-shot job that writes the bus's credentials and the router's ACL."""
+
+
 def test_router_and_one_container_per_service(compose):
     services = compose["services"]
-    assert set(services) == {"zenohd", *SERVICES}
+    assert set(services) == {*NOT_SERVICES, *SERVICES}
     assert services["zenohd"]["image"].startswith("eclipse/zenoh:")
     assert "tcp/0.0.0.0:7447" in services["zenohd"]["command"]
     for name in SERVICES:
@@ -42,6 +47,94 @@ def test_router_and_one_container_per_service(compose):
         assert svc["restart"] in ("unless-stopped", "always", "on-failure")
         assert "zenohd" in svc["depends_on"]
         assert svc["environment"]["HANDOVER_BUS__CONNECT"] == '["tcp/zenohd:7447"]'
+
+
+def _mounts(svc) -> dict[str, str]:
+    """target -> volume name of a service's named-volume mounts (short ``name:/path[:ro]`` or long syntax)."""
+    out = {}
+    for v in svc.get("volumes", []):
+        if isinstance(v, str):
+            source, target = v.split(":")[:2]
+            if not source.startswith(("/", ".")):
+                out[target] = source
+        elif v.get("type") == "volume":
+            out[v["target"]] = v["source"]
+    return out
+
+
+def test_the_router_requires_credentials_and_each_service_has_only_its_own(compose):
+    services = compose["services"]
+    router = services["zenohd"]
+    cmd = router["command"]
+    assert cmd[cmd.index("-c") + 1] == "/keys/router.json5"
+    assert _mounts(router) == {"/keys": "bus-router"}
+    assert router["depends_on"]["bus-keys"]["condition"] == "service_completed_successfully"
+    keys = services["bus-keys"]
+    assert keys["command"][:3] == ["python", "-m", "handover.shared.access"]
+    assert _mounts(keys) == {"/keys/router": "bus-router", **{f"/keys/{s}": f"bus-{s}" for s in SERVICES}}
+    for name in SERVICES:
+        svc = services[name]
+        env = svc["environment"]
+        assert env["HANDOVER_BUS__USER"] == name and env["HANDOVER_BUS__MODE"] == "client"
+        own = {"/run/handover-bus": f"bus-{name}", **({"/var/lib/handover": "panel-data"} if name == "panel" else {})}
+        assert _mounts(svc) == own, f"{name} must see its own password only"
+        assert env["HANDOVER_BUS__PASSWORD_FILE"] == "/run/handover-bus/password"
+        assert "HANDOVER_BUS__PASSWORD" not in env  # never a password in the compose file
+        assert svc["depends_on"]["bus-keys"]["condition"] == "service_completed_successfully"
+    assert set(compose["volumes"]) == {"bus-router", *(f"bus-{s}" for s in SERVICES), "panel-data"}
+
+
+def test_the_key_job_writes_a_router_config_that_admits_each_service(compose, tmp_path, monkeypatch):
+    """Run what bus-keys runs, then start the router it configures (as a Zenoh session, on a free
+    port) and join it as a service with the password file compose mounts."""
+    import json
+
+    import zenoh
+
+    from handover.shared import access, topics
+    from handover.shared.bus import Bus, BusError, free_port, wait_for
+    from handover.shared.messages import Control
+    from handover.shared.settings import BusSettings
+
+    cell = compose["services"]["bus-keys"]["environment"]["HANDOVER_CELL"]
+    for s in SERVICES:
+        (tmp_path / s).mkdir()
+    monkeypatch.setenv("HANDOVER_CELL", cell)
+    assert access.main(["compose", "--out", str(tmp_path)]) == 0
+    assert access.main(["compose", "--out", str(tmp_path)]) == 0  # a second start keeps the passwords
+    creds = access.read_credentials(tmp_path / "router" / "credentials")
+    for s in SERVICES:
+        pw = tmp_path / s / "password"
+        assert pw.read_text().strip() == creds[s] and pw.stat().st_mode & 0o077 == 0
+    conf = json.loads((tmp_path / "router" / "router.json5").read_text())
+    assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == "/keys/credentials"
+    assert conf["access_control"] == access.acl(cell) and conf["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
+    port = free_port()
+    conf["listen"]["endpoints"] = [f"tcp/127.0.0.1:{port}"]
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "router" / "credentials")
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    try:
+        def join(user):
+            return Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user=user,
+                                                           password_file=tmp_path / user / "password")), user)
+
+        with join("tasker") as tasker, join("panel") as panel, join("planner") as planner:
+            got = []
+            tasker.subscribe(topics.CONTROL, got.append)
+            import time
+
+            time.sleep(0.5)
+            planner.publish(topics.CONTROL, Control(stamp_ns=1, action="reset"))  # not the planner's to send
+            panel.publish(topics.CONTROL, Control(stamp_ns=2, action="pause"))
+            assert wait_for(lambda: got, 5)
+            time.sleep(0.3)
+            assert [c.stamp_ns for c in got] == [2]
+        (tmp_path / "wrong").write_text("nope\n")
+        with pytest.raises(BusError, match="as tasker"):
+            Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user="tasker",
+                                                    password_file=tmp_path / "wrong")), "tasker")
+    finally:
+        router.close()
 
 
 def test_the_panel_port_is_published(compose):
@@ -61,6 +154,9 @@ def test_every_command_is_an_entry_point(compose):
         if name == "zenohd":
             continue
         cmd = svc["command"]
+        if name == "bus-keys":
+            assert importlib.util.find_spec(cmd[2]) is not None and cmd[3] == "compose"
+            continue
         if cmd[:2] == ["python", "-m"]:
             module = cmd[2]
             assert module == f"handover.services.{name}", f"{name} runs {module}"
@@ -72,7 +168,7 @@ def test_every_command_is_an_entry_point(compose):
 def test_every_environment_variable_is_a_real_setting(compose, monkeypatch):
     known = setting_paths()
     for name, svc in compose["services"].items():
-        if name == "zenohd":
+        if name in NOT_SERVICES:
             continue
         env = svc.get("environment", {})
         handover = {k: v for k, v in env.items() if k.startswith("HANDOVER_")}
@@ -83,14 +179,35 @@ def test_every_environment_variable_is_a_real_setting(compose, monkeypatch):
                 monkeypatch.delenv(k)
         for k, v in handover.items():
             monkeypatch.setenv(k, v)
-        s = Settings()  # the values themselves validate
+        monkeypatch.setattr(Path, "is_file", lambda p: str(p) == "/run/handover-bus/password" or os.path.isfile(p))
+        s = Settings()  # the values themselves validate (the mounted password file exists in the container only)
+        monkeypatch.undo()
+        assert s.bus.user == name
         assert s.bus.connect == ["tcp/zenohd:7447"] and s.bus.multicast_scouting is False
 
 
+def _instructions() -> list[str]:
+    """The Dockerfile's instructions, comments dropped and continued lines joined (as Docker reads them)."""
+    out, cur = [], ""
+    for ln in (ROOT / "Dockerfile").read_text().splitlines():
+        if ln.lstrip().startswith("#") or (not ln.strip() and not cur):
+            continue
+        cur += ln.rstrip().removesuffix("\\").strip() + " " if ln.rstrip().endswith("\\") else ln.strip()
+        if not ln.rstrip().endswith("\\"):
+            out.append(cur)
+            cur = ""
+    return out
+
+
+def _arg_defaults() -> dict[str, str]:
+    return dict(ln.split(None, 1)[1].split("=", 1) for ln in _instructions() if ln.startswith("ARG ") and "=" in ln)
+
+
 def test_dockerfile_builds_the_project_image():
-    text = (ROOT / "Dockerfile").read_text()
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    assert re.match(r"FROM python:3\.1[1-9]", lines[0])
+    lines = _instructions()
+    base = next(ln for ln in lines if ln.startswith("FROM")).split()[1]
+    base = _arg_defaults().get(base.strip("${}"), base)  # FROM ${PYTHON_IMAGE}: its default
+    assert re.match(r"python:3\.1[1-9]", base)
     copied = {ln.split()[1] for ln in lines if ln.startswith("COPY")}
     assert {"handover", "shared", "services", "pyproject.toml"} <= copied
     assert "world" not in copied  # the simulator stays out of the service image
@@ -100,6 +217,8 @@ def test_dockerfile_builds_the_project_image():
     assert "pip install ." in install and "[train" not in install  # the services need no torch
     cmd = next(ln for ln in lines if ln.startswith("CMD"))
     assert '"handover"' in cmd and "handover" in _scripts()
+    users = [ln.split()[1] for ln in lines if ln.startswith("USER")]
+    assert users and users[-1] not in ("root", "0"), "the services must not run as root"
 
 
 def test_files_the_containers_are_pointed_at_are_in_the_image(compose):
@@ -116,3 +235,311 @@ def test_the_panel_page_ships_with_the_package():
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
     assert "static/*" in cfg["handover.services.panel"]
     assert (ROOT / "services" / "panel" / "static" / "index.html").is_file()
+
+
+# -- issue 16: build context, image pins, hardening, health checks, router port, telemetry ----
+
+
+def _config(**env: str) -> dict:
+    """``docker-compose config`` with these variables set (what a user's shell would set)."""
+    out = subprocess.run([shutil.which("docker-compose"), "-f", str(ROOT / "compose.yaml"), "config"], check=False, capture_output=True,
+                         text=True, timeout=60, env={**os.environ, **env})
+    assert out.returncode == 0, out.stderr
+    return yaml.safe_load(out.stdout)
+
+
+def _raw_compose() -> dict:
+    """compose.yaml as written (variables not substituted)."""
+    return yaml.safe_load((ROOT / "compose.yaml").read_text())
+
+
+def _ignored(rel: str, rules: list[tuple[bool, re.Pattern]]) -> bool:
+    """Docker's .dockerignore rule: the last pattern that matches the path or one of its parent
+    folders decides; ``!`` re-includes."""
+    parts = rel.split("/")
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    out = False
+    for negate, rx in rules:
+        if any(rx.fullmatch(p) for p in prefixes):
+            out = not negate
+    return out
+
+
+def _dockerignore_rules() -> list[tuple[bool, re.Pattern]]:
+    path = ROOT / ".dockerignore"
+    assert path.is_file(), "no .dockerignore: the whole checkout, .venv included, is sent as the build context"
+    rules = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        negate = line.startswith("!")
+        pat = os.path.normpath(line.removeprefix("!").strip()).lstrip("/")
+        rx = "".join(".*" if tok == "**" else "[^/]*" if tok == "*" else "[^/]" if tok == "?" else
+                     tok if tok.startswith("[") else re.escape(tok)  # [co]: a character class, as in Go's filepath.Match
+                     for tok in re.findall(r"\*\*|\*|\?|\[[^\]]*\]|[^*?\[]+", pat))
+        rules.append((negate, re.compile(rx.replace(".*/", "(.*/)?"))))
+    return rules
+
+
+def test_the_build_context_holds_what_the_dockerfile_copies_and_little_else():
+    rules = _dockerignore_rules()
+    reopened = [rx.pattern for negate, rx in rules if negate]
+    sent, size = [], 0
+    for dirpath, dirnames, filenames in os.walk(ROOT):
+        rel_dir = os.path.relpath(dirpath, ROOT)
+        rel_dir = "" if rel_dir == "." else rel_dir + "/"
+        # like Docker, skip an ignored folder unless an exception could re-include something in it
+        dirnames[:] = [d for d in dirnames if not _ignored(rel_dir + d, rules)
+                       or any(p.startswith(re.escape(rel_dir + d)) for p in reopened)]
+        for f in filenames:
+            rel = rel_dir + f
+            if not _ignored(rel, rules):
+                sent.append(rel)
+                size += os.path.getsize(ROOT / rel)
+    assert size < 64 * 2**20, f"the build context is {size / 2**20:.0f} MiB"
+    for heavy in (".venv/", ".git/", "runs/", "world/", "tests/", ".hypothesis/", "handover.egg-info/"):
+        assert not [s for s in sent if s.startswith(heavy)], f"{heavy} is sent to the build"
+    assert not [s for s in sent if "__pycache__" in s]
+    sources = {src for ln in _instructions() if ln.startswith("COPY") for src in ln.split()[1:-1]}
+    for src in sources:
+        files = [str(p.relative_to(ROOT)) for p in (ROOT / src).rglob("*") if p.is_file() and "__pycache__" not in p.parts] \
+            if (ROOT / src).is_dir() else [src]
+        missing = set(files) - set(sent)
+        assert files and not missing, f"the Dockerfile copies {src}, but .dockerignore leaves out {sorted(missing)[:5]}"
+
+
+DIGEST = re.compile(r"@sha256:[0-9a-f]{64}$")
+
+
+def test_every_base_image_is_pinned_by_digest_or_through_a_variable_that_takes_one():
+    """A tag moves. Each image is either ``name@sha256:...`` or a variable a digest can be given
+    in; the defaults are tags because no registry could be asked for digests when this was written."""
+    args = _arg_defaults()
+    header = _instructions()[: next(i for i, ln in enumerate(_instructions()) if ln.startswith("FROM"))]
+    for ln in (ln for ln in _instructions() if ln.startswith("FROM")):
+        image = ln.split()[1]
+        var = re.fullmatch(r"\$\{?(\w+)\}?", image)
+        assert DIGEST.search(image) or (var and any(h.startswith(f"ARG {var[1]}") for h in header)), \
+            f"Dockerfile: {ln} is neither pinned by digest nor an ARG declared before FROM"
+    raw = _raw_compose()
+    for name, svc in raw["services"].items():
+        if "build" in svc:  # built here, from the Dockerfile's FROM; the build passes its base on
+            assert svc["build"]["args"]["PYTHON_IMAGE"] == f"${{PYTHON_IMAGE:-{args['PYTHON_IMAGE']}}}", name
+            continue
+        assert DIGEST.search(svc["image"]) or re.fullmatch(r"\$\{\w+:-[^}]+\}", svc["image"]), \
+            f"{name}: image {svc['image']} is neither pinned by digest nor a variable"
+    pinned = "@sha256:" + "0123456789abcdef" * 4  # any digest: compose must hand it on unchanged
+    cfg = _config(ZENOH_IMAGE="eclipse/zenoh:1.10.2" + pinned, PYTHON_IMAGE="python:3.11-slim" + pinned)
+    assert cfg["services"]["zenohd"]["image"] == "eclipse/zenoh:1.10.2" + pinned
+    for name in (*SERVICES, "bus-keys"):
+        assert cfg["services"][name]["build"]["args"]["PYTHON_IMAGE"] == "python:3.11-slim" + pinned
+
+
+MEASURED_PEAK_MIB = {"camera_replay": 104, "classifier": 185, "planner": 248, "tasker": 214, "robot_sim": 144, "panel": 119}
+"""Peak RSS of each service under ``handover demo --no-telemetry --loop`` (45 s, the bundled
+recording at 30 fps, 2 cores; psutil sampling every 0.2 s), when the limits were set."""
+
+
+def _bytes(size: str | int) -> int:
+    m = re.fullmatch(r"(\d+)([kmg]?)b?", str(size).lower())
+    assert m, f"unreadable size {size!r}"
+    return int(m[1]) * {"": 1, "k": 2**10, "m": 2**20, "g": 2**30}[m[2]]
+
+
+def test_every_container_is_locked_down_and_limited(compose):
+    for name, svc in compose["services"].items():
+        assert svc.get("read_only") is True, f"{name}: the root file system is writable"
+        assert svc.get("cap_drop") == ["ALL"], f"{name}: capabilities are not dropped"
+        assert svc.get("cap_add", []) == (["CHOWN"] if name == "bus-keys" else []), f"{name} adds {svc.get('cap_add')}"
+        assert "no-new-privileges:true" in svc.get("security_opt", []), name
+        assert any(t.split(":")[0] == "/tmp" for t in svc.get("tmpfs", [])), f"{name}: no /tmp"
+        assert 0 < float(svc["cpus"]) <= 2 and 0 < int(svc["pids_limit"]) <= 4096, name
+        limit = _bytes(svc["mem_limit"])
+        assert limit <= 2**30, f"{name}: {svc['mem_limit']}"
+        if name in MEASURED_PEAK_MIB:  # room for its peak and for the health probe beside it
+            assert limit >= 2 * MEASURED_PEAK_MIB[name] * 2**20, f"{name}: {svc['mem_limit']} for a {MEASURED_PEAK_MIB[name]} MiB peak"
+        if name in SERVICES:
+            assert svc.get("user") in (None, "1000", "1000:1000"), f"{name} runs as {svc.get('user')}"
+
+
+def test_what_the_panel_writes_goes_to_its_volume_and_the_image_prepares_it(compose, monkeypatch):
+    """Only the panel writes files (its trial ledger and token, under the cache root); with a
+    read-only root they must land on its own volume, which the image creates for its user."""
+    from handover.services.panel.ledger import runs_dir, trials_path
+
+    svc = compose["services"]["panel"]
+    for k, v in svc["environment"].items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(Path, "is_file", lambda p: str(p) == "/run/handover-bus/password" or os.path.isfile(p))
+    s = Settings()
+    monkeypatch.undo()
+    volume_dirs = [t for t, v in _mounts(svc).items() if v == "panel-data"]
+    assert volume_dirs == [str(s.cache_root())]
+    for path in (runs_dir(s), trials_path(s)):
+        assert Path(path).is_relative_to(volume_dirs[0]), path
+    prep = next(ln for ln in _instructions() if "/var/lib/handover" in ln)
+    assert "-o handover" in prep and _instructions().index(prep) < _instructions().index("USER handover")
+    keys = compose["services"]["bus-keys"]["command"]
+    uid = re.search(r"--uid (\d+)", next(ln for ln in _instructions() if "useradd" in ln))[1]
+    assert keys[keys.index("--owner") + 1] == f"{uid}:{uid}"  # the image's user reads the password files
+
+
+def _probe(svc: dict, env: dict, cwd: Path) -> subprocess.CompletedProcess:
+    """Run a service's health check as Docker would (exec form), with ``env`` as its environment."""
+    test = svc["healthcheck"]["test"]
+    assert test[0] == "CMD" and test[1] == "python"
+    base = {k: v for k, v in os.environ.items() if not k.startswith("HANDOVER_")}
+    return subprocess.run([sys.executable, *test[2:]], env={**base, **env}, cwd=cwd, check=False, capture_output=True, text=True, timeout=30)
+
+
+def test_each_service_is_healthy_while_its_own_heartbeat_reaches_the_router(compose, tmp_path, monkeypatch):
+    """The probe, run against a router that bus-keys configured: healthy while the service's
+    heartbeat arrives, unhealthy once it stops, whoever else still beats."""
+    import json
+    import threading
+    import time
+
+    import zenoh
+
+    from handover.shared import access, topics
+    from handover.shared.bus import Bus, free_port
+    from handover.shared.messages import ServiceStatus
+    from handover.shared.settings import BusSettings
+
+    services = compose["services"]
+    assert "healthcheck" not in services["bus-keys"]  # a one-shot job
+    probes = {name: services[name]["healthcheck"] for name in SERVICES}
+    for name, hc in probes.items():
+        assert hc["retries"] >= 1 and hc["interval"] and hc["timeout"] and hc["start_period"], name
+        if name != "panel":
+            assert hc["test"] == probes["planner"]["test"], f"{name} probes differently"
+    cell = services["bus-keys"]["environment"]["HANDOVER_CELL"]
+    for s in SERVICES:
+        (tmp_path / s).mkdir()
+    monkeypatch.setenv("HANDOVER_CELL", cell)
+    assert access.main(["compose", "--out", str(tmp_path)]) == 0
+    conf = json.loads((tmp_path / "router" / "router.json5").read_text())
+    port = free_port()
+    conf["listen"]["endpoints"] = [f"tcp/127.0.0.1:{port}"]
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "router" / "credentials")
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    endpoint = f'["tcp/127.0.0.1:{port}"]'
+
+    def beat(user: str, stop: threading.Event) -> threading.Thread:
+        bus = Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user=user,
+                                                      password_file=tmp_path / user / "password")), user)
+
+        def run():
+            with bus:
+                while not stop.is_set():
+                    bus.publish(topics.STATUS, ServiceStatus(stamp_ns=time.time_ns(), cell=cell, service=user, pid=1, uptime_s=1.0),
+                                service=user)
+                    stop.wait(0.2)
+
+        t = threading.Thread(target=run, daemon=True)
+        t.start()
+        return t
+
+    env = {**services["planner"]["environment"], "HANDOVER_BUS__CONNECT": endpoint,
+           "HANDOVER_BUS__PASSWORD_FILE": str(tmp_path / "planner" / "password"), "HANDOVER_HEARTBEAT_S": "0.5"}
+    planner, tasker = threading.Event(), threading.Event()
+    try:
+        threads = [beat("planner", planner), beat("tasker", tasker)]
+        up = _probe(services["planner"], env, tmp_path)
+        assert up.returncode == 0, up.stderr
+        planner.set()
+        threads[0].join(5)
+        down = _probe(services["planner"], env, tmp_path)
+        assert down.returncode == 1, down.stderr  # the tasker still beats: not the planner's health
+    finally:
+        planner.set()
+        tasker.set()
+        router.close()
+    gone = _probe(services["planner"], env, tmp_path)  # no router: every service is unhealthy
+    assert gone.returncode != 0
+
+
+def test_the_panel_is_healthy_while_it_answers_healthz(compose, cell, tmp_path):
+    import threading
+
+    import uvicorn
+
+    from handover.services.panel.app import create_app
+    from handover.services.panel.outbox import BusOutbox
+    from handover.services.panel.store import PanelStore
+    from handover.shared.bus import Bus, free_port, wait_for
+    from handover.shared.health import HealthMonitor
+    from handover.shared.settings import BusSettings
+
+    svc = compose["services"]["panel"]
+    port = free_port()
+    settings = Settings(cell=cell, bus=BusSettings(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    env = {"HANDOVER_PANEL__PORT": str(port)}
+    with Bus(settings, "panel") as bus:
+        health = HealthMonitor(bus)
+        app = create_app(PanelStore(settings, health), BusOutbox(bus, health), "token")
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+        t = threading.Thread(target=server.run, daemon=True)
+        t.start()
+        try:
+            assert wait_for(lambda: server.started, 15)
+            up = _probe(svc, env, tmp_path)
+            assert up.returncode == 0, up.stderr
+        finally:
+            server.should_exit = True
+            t.join(10)
+    down = _probe(svc, env, tmp_path)
+    assert down.returncode == 1 and "Connection refused" in down.stderr
+    assert svc["environment"]["HANDOVER_PANEL__PORT"] == str(Settings().panel.port)
+
+
+def test_the_router_is_published_on_loopback_only_and_its_port_is_configurable(compose):
+    ports = compose["services"]["zenohd"]["ports"]
+    assert ports == ["127.0.0.1:7447:7447/tcp"]
+    assert _config(ZENOH_HOST_PORT="17447")["services"]["zenohd"]["ports"] == ["127.0.0.1:17447:7447/tcp"]
+    for name, svc in compose["services"].items():  # nothing listens beyond the host's loopback
+        assert all(str(p).startswith("127.0.0.1:") for p in svc.get("ports", [])), name
+
+
+def test_rerun_is_an_extra_the_image_installs_only_when_asked(compose, tmp_path):
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert not [d for d in project["dependencies"] if d.startswith("rerun")], "rerun-sdk is a hard dependency"
+    extras = project["optional-dependencies"]
+    assert [d for d in extras["telemetry"] if d.startswith("rerun-sdk")]
+    assert "handover[telemetry]" in extras["dev"]  # the tests and `make demo` keep it
+    for name in (*SERVICES, "bus-keys"):
+        assert compose["services"][name]["build"]["args"]["TELEMETRY"] == "false", name
+    assert _config(WITH_TELEMETRY="true")["services"]["panel"]["build"]["args"]["TELEMETRY"] == "true"
+    # the install step, run as the build runs it, with a pip that only says what it was asked
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "pip").write_text('#!/bin/sh\necho "$@" >> "$PIP_LOG"\n')
+    (bin_ / "pip").chmod(0o755)
+    step = next(ln for ln in _instructions() if ln.startswith("RUN") and "pip install" in ln).removeprefix("RUN ")
+    for value, args in (("false", "install ."), (_arg_defaults()["TELEMETRY"], "install ."), ("true", "install .[telemetry]")):
+        log = tmp_path / f"pip-{value}.log"
+        out = subprocess.run(["sh", "-c", step], env={"PATH": f"{bin_}:/usr/bin:/bin", "TELEMETRY": value, "PIP_LOG": str(log)},
+                             check=False, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and log.read_text().split("\n")[0] == args, (value, out.stderr)
+    bad = subprocess.run(["sh", "-c", step], env={"PATH": f"{bin_}:/usr/bin:/bin", "TELEMETRY": "yes", "PIP_LOG": str(tmp_path / "x")},
+                         check=False, capture_output=True, text=True, timeout=30)
+    assert bad.returncode != 0 and "TELEMETRY must be true or false" in bad.stderr
+
+
+def test_the_services_run_without_rerun_installed(tmp_path):
+    """What the image without the extra holds: every service module and telemetry (off) import
+    with rerun unavailable."""
+    code = "\n".join([
+        "import sys",
+        "sys.modules.update({m: None for m in ('rerun', 'rerun_cli', 'rerun_bindings')})",  # import rerun -> ImportError
+        "import importlib",
+        *(f"importlib.import_module('handover.services.{s}.service')" for s in SERVICES),
+        "from handover.shared.settings import Settings",
+        "from handover.shared.telemetry import open_telemetry",
+        "assert open_telemetry(Settings(), 'classifier') is not None",
+        "assert not [m for m in sys.modules if m.startswith('rerun') and sys.modules[m] is not None]",
+    ])
+    base = {k: v for k, v in os.environ.items() if not k.startswith("HANDOVER_")}
+    out = subprocess.run([sys.executable, "-c", code], env=base, cwd=tmp_path, check=False, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]

@@ -1,4 +1,5 @@
-"""`handover up` end to end: six processes, a crash restarted, a clean stop with no orphans."""
+"""`handover up` end to end: six processes behind the launcher's router, a crash restarted, an
+intruder without credentials refused, a clean stop with no orphans."""
 
 import os
 import signal
@@ -8,9 +9,10 @@ import time
 
 import psutil
 
-from handover.launcher import endpoints
+from handover.launcher import endpoints, joining
 from handover.shared import topics
-from handover.shared.bus import Bus, wait_for
+from handover.shared.bus import Bus, BusError, wait_for
+from handover.shared.messages import RobotCommand
 from handover.shared.settings import BusSettings, Settings
 from handover.shared.topics import SERVICES
 from tests.conftest import free_port_block
@@ -18,13 +20,31 @@ from tests.conftest import free_port_block
 
 
 
+def _join(settings: Settings, timeout_s: float) -> Bus:
+    """A client Bus once the launcher's router answers (a client's session needs a router to open)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return Bus(settings, "test")
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def test_up_restarts_a_killed_service_and_stops_everything(cell, tmp_path):
     base = free_port_block(len(SERVICES))
-    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_HEARTBEAT_S="0.3", HANDOVER_LAUNCHER__BACKOFF_INITIAL_S="0.2")
+    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_HEARTBEAT_S="0.3", HANDOVER_LAUNCHER__BACKOFF_INITIAL_S="0.2",
+               HANDOVER_CACHE_DIR=str(tmp_path))
     log = open(tmp_path / "up.log", "w+")
     up = subprocess.Popen([sys.executable, "-m", "handover.cli", "up", "--base-port", str(base)], env=env, stdout=log, stderr=subprocess.STDOUT)
-    settings = Settings(cell=cell, bus=BusSettings(connect=list(endpoints(base).values())))
-    bus = Bus(settings, "test")
+    assert wait_for(lambda: (tmp_path / "bus" / "credentials").exists(), 30), "no credentials were generated"
+    assert (tmp_path / "bus" / "credentials").stat().st_mode & 0o077 == 0
+    settings = joining(Settings(cell=cell, cache_dir=tmp_path), endpoints(base).values())  # as the CLI
+    bus = _join(settings, 20)
+    intruder = Bus(Settings(cell=cell, bus=BusSettings(connect=[endpoints(base)["robot_sim"]], multicast_scouting=False)), "intruder")
+    commands = []
+    bus.subscribe(topics.ROBOT_COMMAND, commands.append)
     pids: dict[str, int] = {}
     bus.subscribe(topics.STATUS, lambda s: pids.__setitem__(s.service, s.pid))
     try:
@@ -32,6 +52,10 @@ def test_up_restarts_a_killed_service_and_stops_everything(cell, tmp_path):
         assert wait_for(lambda: set(pids) == set(SERVICES), 10)
         children = {p.pid for p in psutil.Process(up.pid).children(recursive=True)}
         assert set(pids.values()) <= children
+        assert intruder.alive(timeout=0.5) == set()  # no credentials: the router refuses it, it hears nothing
+        intruder.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=1, command_id="forged", kind="stop", estop=True))
+        time.sleep(0.5)
+        assert not [c for c in commands if c.command_id == "forged"]
 
         victim = pids["classifier"]
         os.kill(victim, signal.SIGKILL)
@@ -42,6 +66,7 @@ def test_up_restarts_a_killed_service_and_stops_everything(cell, tmp_path):
         assert "classifier exited with code -9" in text and "restarting classifier (restart 1)" in text
         all_pids = children | set(pids.values())
     finally:
+        intruder.close()
         bus.close()
         up.send_signal(signal.SIGTERM)
         code = up.wait(timeout=15)

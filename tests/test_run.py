@@ -66,6 +66,20 @@ def test_a_recorded_handover_completes_and_its_trial_record_arrives(feed, cell):
     assert any("replay finished" in line for line in lines)
 
 
+def _join(settings, name: str, timeout_s: float = 30.0):
+    """A session on the run's router, once the launcher (started on another thread) has opened it."""
+    from handover.shared.bus import Bus, BusError
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return Bus(settings, name)
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_still_completes(cell):
     """The fault test: SIGKILL the classifier while the tasker follows its plan. Within 0.5 s the
     robot stops or backs off; the launcher restarts the classifier; the handover completes. A
@@ -74,7 +88,7 @@ def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_sti
     import signal
     import threading
 
-    from handover.launcher import endpoints
+    from handover.launcher import endpoints, joining
     from handover.shared import topics
     from handover.shared.bus import Bus, wait_for
     from handover.world.episodes import cached_feed
@@ -86,9 +100,9 @@ def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_sti
     runner = threading.Thread(target=lambda: out.setdefault("records", run_feed(path, "ours", settings, settle_s=15.0)))
     runner.start()
     eps = endpoints(base)
-    watch = Settings(cell=cell, bus={"connect": [eps[n] for n in ("tasker", "robot_sim", "classifier")]})
+    watch = joining(settings, [eps[n] for n in ("tasker", "robot_sim", "classifier")])  # the router's cli user
     ops, robot, status = [], [], {}
-    with Bus(watch, "fault-test") as bus:
+    with _join(watch, "fault-test") as bus:
         bus.subscribe(topics.TASKER_STATE, lambda s: ops.append((time.monotonic(), s.operator)))
         progress: list[float] = []
         bus.subscribe(topics.ROBOT_STATE, lambda s: (robot.append((time.monotonic(), s.mode)), progress.append(s.trajectory_progress)))
