@@ -150,6 +150,8 @@ def run_demo(
         "HANDOVER_REPLAY__FILE": str(path),
         "HANDOVER_REPLAY__LOOP": "true" if loop else "false",
         "HANDOVER_REPLAY__START_DELAY_S": os.environ.get("HANDOVER_REPLAY__START_DELAY_S", "2.0"),
+        # the first frames of a short recording must reach a classifier and an executive that are up
+        "HANDOVER_REPLAY__AWAIT_SERVICES": '["classifier", "tasker", "robot_sim", "planner"]',
         "HANDOVER_PANEL__TOKEN": token,
         "HANDOVER_PANEL__PORT": str(port),
         "HANDOVER_TELEMETRY__SINK": "off",

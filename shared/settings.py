@@ -115,6 +115,12 @@ class ReplaySettings(Section):
     start_delay_s: float = Field(
         default=0.0, ge=0, le=60, description="wait before the first frame of a recording, so subscribers can join"
     )
+    await_services: list[str] = Field(
+        default_factory=list, max_length=16,
+        description="services whose liveliness token must be on the bus before the first frame of a recording (at most "
+        "await_timeout_s; then it plays anyway): a run that needs its first frames classified, such as the demo",
+    )
+    await_timeout_s: float = Field(default=30.0, gt=0, le=600)
     poll_s: float = Field(default=0.5, gt=0, le=10, description="how often to look for a new version of file")
 
 

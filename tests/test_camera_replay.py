@@ -259,3 +259,25 @@ def test_the_bundled_recording_plays_every_frame_at_30_fps():
     assert [m.stamp_ns for _, m in h.depth] == stamps and len(stamps) == 30
     arrivals = np.array([t for t, _ in h.depth])
     assert (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) == pytest.approx(30.0, rel=0.15)
+
+
+def test_the_replay_waits_for_the_services_it_is_told_to_await(tmp_path):
+    """replay.await_services: no frame before the named service's liveliness token is on the bus
+    (the demo's short recording must reach a classifier that is up), then the whole recording."""
+    import json
+
+    path = tmp_path / "feed.mcap"
+    write_feed(path, frames=6, width=64, height=48, truth=False)
+    h = Harness(path, HANDOVER_REPLAY__AWAIT_SERVICES='["classifier"]', HANDOVER_REPLAY__START_DELAY_S="0")
+    try:
+        h.wait_state(lambda s: s.state == "waiting for classifier", timeout=15)
+        time.sleep(1.0)
+        assert h.depth == []  # nothing played while no classifier is alive
+        there = json.loads(h.env["HANDOVER_BUS__LISTEN"])
+        with Bus(Settings(cell=h.env["HANDOVER_CELL"], bus=BusSettings(connect=there)), "classifier") as classifier:
+            classifier.declare_alive()
+            h.wait_state(lambda s: s.state == "finished", timeout=10)
+            assert wait_for(lambda: len(h.depth) == 6, 2)
+    finally:
+        h.stop()
+    assert h.proc.returncode == 0

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from handover.services.camera_replay.replay import Replay
 from handover.shared.feed import FeedError, open_feed
+from handover.shared.health import HealthMonitor
 from handover.shared.messages import DepthFrame
 from handover.shared.runtime import ServiceContext, service_main
 from handover.shared.telemetry import Telemetry, open_telemetry
@@ -66,6 +67,8 @@ class Player:
         self.passes = 0
         self.late = 0
         self.published = 0
+        self.monitor: HealthMonitor | None = None
+        """Liveliness of the services ``replay.await_services`` names (None: await none)."""
         self._sent: deque[float] = deque()
         self.telemetry = Telemetry(NAME)
         """Disabled until setup opens the configured one."""
@@ -159,6 +162,16 @@ class Player:
         """Publish every emission at its time; returns the state to report afterwards."""
         ctx, stop = self.ctx, self.ctx.stop
         version = _version(self.path)
+        if self.monitor is not None:  # the services that must hear the first frame join first
+            wanted, deadline = set(self.cfg.await_services), time.monotonic() + self.cfg.await_timeout_s
+            ctx.state = "waiting for " + ", ".join(sorted(wanted))
+            while not wanted <= self.monitor.alive():
+                if stop.wait(0.1):
+                    return "stopped"
+                if time.monotonic() > deadline:
+                    log.warning("playing without %s: not alive after %.0f s", sorted(wanted - self.monitor.alive()),
+                                self.cfg.await_timeout_s)
+                    break
         if self.cfg.start_delay_s and stop.wait(self.cfg.start_delay_s):
             return "stopped"
         ctx.state = "playing"
@@ -197,6 +210,8 @@ class Player:
 def setup(ctx: ServiceContext):
     player = Player(ctx)
     player.telemetry = open_telemetry(ctx.settings, NAME)
+    if player.cfg.await_services:
+        player.monitor = HealthMonitor(ctx.bus)
     ctx.detail_fn = player.detail
     ctx.state = "starting" if player.path is not None else "no feed"
     return player.run
