@@ -37,7 +37,10 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
 @pytest.fixture
 def running_system(cell, monkeypatch):
     http_port = free_port_block(1)
-    for k, v in {"HANDOVER_REPLAY__FILE": str(FEED), "HANDOVER_REPLAY__LOOP": "true", "HANDOVER_REPLAY__START_DELAY_S": "1.0",
+    # heartbeats every 0.37 s: the feed's frame comes from camera_replay's heartbeat, and a 1 s
+    # recording looped and sampled every 1 s (the default) can show the same frame for ever
+    for k, v in {"HANDOVER_HEARTBEAT_S": "0.37",
+                 "HANDOVER_REPLAY__FILE": str(FEED), "HANDOVER_REPLAY__LOOP": "true", "HANDOVER_REPLAY__START_DELAY_S": "1.0",
                  "HANDOVER_PANEL__TOKEN": TOKEN, "HANDOVER_PANEL__PORT": str(http_port), "HANDOVER_TELEMETRY__SINK": "off"}.items():
         monkeypatch.setenv(k, v)
     launcher = Launcher(Settings(cell=cell, launcher=LauncherSettings(base_port=free_port_block(len(SERVICES)))))
