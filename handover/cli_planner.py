@@ -32,23 +32,33 @@ def bench(
     seed: int = 0,
     time_limit: Annotated[float, typer.Option(help="Seconds per MBM problem.")] = 1.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    compare_naive: Annotated[bool, typer.Option(
+        "--compare-naive", help="Also run OMPL's RRT-Connect over the exact meshes only, on the same problems in the "
+                                "same run, and print the ratio of medians (naive / fast).")] = False,
 ) -> None:
     """Handover scenes (goals + RRT-Connect to the standoff; targets p50 <= 50 ms, p95 <= 200 ms), or with --mbm
     every MoveIt problem pair (target >= 99 % solved within 1 s)."""
     from handover.services.planner import bench as b
 
+    if not time_limit > 0:
+        raise typer.BadParameter(f"must be a positive number of seconds, got {time_limit}", param_hint="--time-limit")
     bar, progress = _bar("mbm" if mbm else "handover scenes")
     if mbm is not None:
         if not mbm.is_dir():
             raise typer.BadParameter(f"{mbm}: no such directory", param_hint="--mbm")
         try:
-            result = b.run_mbm(mbm, time_limit, progress=progress)
+            result = b.run_mbm(mbm, time_limit, progress=progress, compare_naive=compare_naive)
         except ValueError as exc:  # no problem pairs under the folder: a usage error, not a traceback
             bar.close()
             raise typer.BadParameter(" ".join(str(exc).split()), param_hint="--mbm") from None
     else:
-        result = b.run_handover(n, seed, progress=progress)
+        result = b.run_handover(n, seed, progress=progress, compare_naive=compare_naive)
     bar.close()
+    if compare_naive:
+        ratio = result["overall"]["ratio_p50"] if mbm is not None else result["ratio_p50"]
+        per_set = "".join(f", {k} {v['ratio_p50']}" for k, v in result.get("sets", {}).items())
+        stderr().print(f"naive / fast median planning time: {ratio}{per_set}" if ratio is not None
+                       else "naive / fast median planning time: none (no problem solved by both)", highlight=False)
     if as_json:
         print(json.dumps(result))
         return

@@ -19,7 +19,18 @@ progress bar and return one JSON-able dict. Times are wall-clock on one thread.
   feasible goals + approach + RRT-Connect to the standoff + time parameterization; p50/p95/
   max of the planning time and the success rate. The targets are p50 <= 50 ms, p95 <= 200 ms.
 - ``collision_rate``: CollisionScene.collides per second on random in-limit configurations
-  against one handover scene, overall and on the collision-free ones (no early exit).
+  against one handover scene, overall and on the collision-free ones (no early exit), and the
+  sphere model's states per second on the same states in batches of 64.
+
+Both benches plan with the sphere model on (rrt.use_fast(True), ``"fast_model": true`` in the
+result), whatever rrt.FAST_DEFAULT says, so that they measure it. Collision checks per second
+(issue 20), per set: the states the searches checked (sphere-model
+states and exact ones, rrt.JointPlan.checks) over the time those searches took, straight-line
+solutions left out (they search nothing). ``compare_naive`` runs every problem a second time,
+in the same run, with the sphere model off (rrt.use_fast(False): OMPL's RRT-Connect over the
+exact meshes, the straight segment tried first as in the fast run), and reports its figures under
+``naive`` and ``ratio_p50``: the naive median over the fast median, both over the problems both
+solved (a ratio above 1 means the fast planner is faster).
 """
 
 from __future__ import annotations
@@ -35,9 +46,10 @@ import numpy as np
 from handover.services.planner import moveit
 from handover.services.planner.core import Planner
 from handover.services.planner.handover_scenes import handover_request
+from handover.services.planner import rrt
 from handover.services.planner.rrt import DEFAULT_RESOLUTION_M, plan
 from handover.services.planner.scene import to_primitives
-from handover.shared.panda import Q_MAX, Q_MIN
+from handover.shared.panda import Q_MAX, Q_MIN, CollisionScene
 from handover.shared.settings import PlannerSettings
 from handover.shared.taxonomy import HOLDING_CLASSES
 
@@ -78,13 +90,58 @@ def _percentiles(values_s: list[float]) -> dict[str, float | None]:
             "max_ms": round(float(ms.max()), 2)}
 
 
+def _checks_per_s(checks: int, seconds: float) -> int | None:
+    return round(checks / seconds) if seconds > 0 and checks else None
+
+
+def _ratio(naive: list[float | None], fast: list[float | None]) -> float | None:
+    """Median naive time over median fast time, over the problems both solved."""
+    both = [(a, b) for a, b in zip(naive, fast, strict=True) if a is not None and b is not None]
+    if not both:
+        return None
+    return round(float(np.median([a for a, _ in both]) / np.median([b for _, b in both])), 3)
+
+
+class _Runs:
+    """One planner variant's outcomes over a set: time per problem (None: not solved in time)."""
+
+    def __init__(self):
+        self.times: list[float | None] = []
+        self.ok = self.direct = self.checks = 0
+        self.search_s = 0.0
+        self.failures: Counter = Counter()
+
+    def add(self, res, dt: float, time_limit_s: float) -> None:
+        solved = res.ok and dt <= time_limit_s
+        self.times.append(dt if solved else None)
+        if solved:
+            self.ok += 1
+            self.direct += res.direct
+        else:
+            self.failures[res.reason.split(" (")[0] if not res.ok else "over the time limit"] += 1
+        if not res.direct:
+            self.checks += res.checks
+            self.search_s += dt
+
+    def solved_times(self) -> list[float]:
+        return [t for t in self.times if t is not None]
+
+    def summary(self, n: int) -> dict:
+        return {"solved": self.ok, "success_rate": _rate(self.ok, n), "straight_line": self.direct,
+                **_percentiles(self.solved_times()), "checks_per_s": _checks_per_s(self.checks, self.search_s),
+                "failures": dict(self.failures)}
+
+
 def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: float = DEFAULT_RESOLUTION_M,
-            progress: Progress = None, report: Report = None) -> dict:
+            progress: Progress = None, report: Report = None, compare_naive: bool = False) -> dict:
     """Solve every problem pair under ``directory`` (one sub-folder per set, or the folder
-    itself when it holds pairs). Returns per-set and overall success and time percentiles.
-    Refused pairs are skipped and reported (see the module docstring); a directory without
-    pairs is a ValueError."""
+    itself when it holds pairs). Returns per-set and overall success and time percentiles,
+    collision checks per second and, with ``compare_naive``, the naive planner's figures and
+    the ratio of medians (see the module docstring). Refused pairs are skipped and reported;
+    a directory without pairs is a ValueError."""
     report = report or _stderr
+    if not (isinstance(time_limit_s, (int, float)) and time_limit_s > 0):
+        raise ValueError(f"time limit must be a positive number of seconds, got {time_limit_s!r}")
     root = Path(directory)
     if not root.is_dir():
         raise ValueError(f"{root} is not a directory")
@@ -95,9 +152,12 @@ def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: floa
     if not sets:
         raise ValueError(f"no sceneNNNN.yaml / requestNNNN.yaml pairs under {root}")
     total = sum(len(v) for v in sets.values())
-    done, out, all_times, all_ok, refused = 0, {}, [], 0, []
+    done, out, refused = 0, {}, []
+    every, every_naive = _Runs(), _Runs()
+    rrt.sphere_scene(CollisionScene())  # warm the sphere model's caches outside the timed plans
+    refused_before = rrt.STATS.judge_refused
     for name, pairs in sets.items():
-        times, ok, direct, failures, skipped = [], 0, 0, Counter(), 0
+        fast, naive, skipped = _Runs(), _Runs(), 0
         for sp, rp in pairs:
             loaded, reason = _load_pair(sp, rp)
             done += 1
@@ -109,28 +169,32 @@ def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: floa
                     progress(done, total)
                 continue
             scene, problem = loaded
-            t0 = time.perf_counter()
-            res = plan(scene, problem.start, problem.goal, time_limit_s, resolution_m, simplify_s=0.05)
-            dt = time.perf_counter() - t0
-            if res.ok and dt <= time_limit_s:
-                ok += 1
-                times.append(dt)
-                direct += res.direct
-            else:
-                failures[res.reason.split(" (")[0] if not res.ok else "over the time limit"] += 1
+            for runs, whole, on in ((fast, every, True), (naive, every_naive, False)):
+                if not on and not compare_naive:
+                    continue
+                t0 = time.perf_counter()
+                res = plan(scene, problem.start, problem.goal, time_limit_s, resolution_m, simplify_s=0.05, fast=on)
+                dt = time.perf_counter() - t0
+                runs.add(res, dt, time_limit_s)
+                whole.add(res, dt, time_limit_s)
             if progress:
                 progress(done, total)
-        all_times += times
-        all_ok += ok
         n = len(pairs) - skipped
-        out[name] = {"problems": n, "refused": skipped, "solved": ok, "success_rate": _rate(ok, n),
-                     "straight_line": direct, **_percentiles(times), "failures": dict(failures)}
+        out[name] = {"problems": n, "refused": skipped, **fast.summary(n)}
+        if compare_naive:
+            out[name]["naive"] = naive.summary(n)
+            out[name]["ratio_p50"] = _ratio(naive.times, fast.times)
     n = total - len(refused)
     if refused:
         report(f"skipped {len(refused)} of {total} problem pairs (refused files, one line each above)")
-    return {"time_limit_s": time_limit_s, "resolution_m": resolution_m, "sets": out,
-            "overall": {"problems": n, "refused": len(refused), "solved": all_ok, "success_rate": _rate(all_ok, n),
-                        **_percentiles(all_times)},
+    overall = {"problems": n, "refused": len(refused), **every.summary(n),
+               "judge_refused": rrt.STATS.judge_refused - refused_before}
+    overall.pop("failures")
+    if compare_naive:
+        overall["naive"] = every_naive.summary(n)
+        overall["naive"].pop("failures")
+        overall["ratio_p50"] = _ratio(every_naive.times, every.times)
+    return {"fast_model": True, "time_limit_s": time_limit_s, "resolution_m": resolution_m, "sets": out, "overall": overall,
             "refused": refused}
 
 
@@ -148,36 +212,80 @@ def collision_rate(n: int = 20000, seed: int = 0) -> dict:
     for q in free:
         scene.collides(q)
     free_rate = len(free) / (time.perf_counter() - t0) if len(free) else None
+    spheres = rrt.sphere_scene(scene)
+    t0 = time.perf_counter()
+    sphere_hits = np.concatenate([spheres.collides(qs[i:i + 64]) for i in range(0, n, 64)])
+    sphere_rate = n / (time.perf_counter() - t0)
     return {"checks_per_s": round(rate), "free_checks_per_s": round(free_rate) if free_rate else None,
-            "collision_fraction": round(float(np.mean(hits)), 3), "obstacles": len(req.obstacles)}
+            "collision_fraction": round(float(np.mean(hits)), 3), "obstacles": len(req.obstacles),
+            "sphere_states_per_s": round(sphere_rate), "sphere_collision_fraction": round(float(sphere_hits.mean()), 3),
+            "sphere_free_but_exact_collision": int((~sphere_hits & np.array(hits)).sum())}
+
+
+def _handover_pass(planner: Planner, n: int, seed: int, budget_s: float, progress: Progress, offset: int, total: int):
+    rng = np.random.default_rng(seed)
+    times, ok, outcomes, per_class, searches = [], 0, Counter(), {}, []
+    original = rrt.plan
+
+    def counted(*args, **kwargs):  # the searches' own checks and times, for checks per second
+        t0 = time.perf_counter()
+        res = original(*args, **kwargs)
+        if not res.direct:
+            searches.append((res.checks, time.perf_counter() - t0))
+        return res
+
+    from handover.services.planner import core
+
+    core.plan_joint = counted
+    try:
+        for i in range(n):
+            label = HOLDING_CLASSES[i % len(HOLDING_CLASSES)]
+            req = handover_request(rng, label, request_id=f"bench{i}", budget_s=budget_s)
+            t0 = time.perf_counter()
+            res = planner.plan(req)
+            dt = time.perf_counter() - t0
+            times.append(dt)
+            ok += res.ok
+            outcomes.update(c.outcome for c in res.candidates)
+            c = per_class.setdefault(label, {"n": 0, "ok": 0})
+            c["n"] += 1
+            c["ok"] += int(res.ok)
+            if progress:
+                progress(offset + i + 1, total)
+    finally:
+        core.plan_joint = original
+    checks = sum(c for c, _ in searches)
+    seconds = sum(s for _, s in searches)
+    return times, {"success_rate": round(ok / n, 4), "planned": ok, **_percentiles(times), "per_class": per_class,
+                   "candidate_outcomes": dict(outcomes), "searches": len(searches),
+                   "search_checks_per_s": _checks_per_s(checks, seconds)}
 
 
 def run_handover(n: int = 100, seed: int = 0, budget_s: float = 1.0, progress: Progress = None,
-                 settings: PlannerSettings | None = None) -> dict:
-    """Plan ``n`` generated handover grasps (find goals + approach + RRT-Connect + timing)."""
+                 settings: PlannerSettings | None = None, compare_naive: bool = False) -> dict:
+    """Plan ``n`` generated handover grasps (find goals + approach + RRT-Connect + timing).
+    Times are over every request, planned or not (as before issue 20). With ``compare_naive`` the same requests run
+    again with the sphere model off, in the same run (see the module docstring)."""
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
+    total = 2 * n if compare_naive else n
     planner = Planner(settings or PlannerSettings(seed=seed))
-    rng = np.random.default_rng(seed)
-    times, ok, outcomes, per_class = [], 0, Counter(), {}
-    planner.plan(handover_request(np.random.default_rng(seed + 10**6), "pinch-side"))  # warm-up (imports, caches)
-    for i in range(n):
-        label = HOLDING_CLASSES[i % len(HOLDING_CLASSES)]
-        req = handover_request(rng, label, request_id=f"bench{i}", budget_s=budget_s)
-        t0 = time.perf_counter()
-        res = planner.plan(req)
-        dt = time.perf_counter() - t0
-        times.append(dt)
-        ok += res.ok
-        outcomes.update(c.outcome for c in res.candidates)
-        c = per_class.setdefault(label, {"n": 0, "ok": 0})
-        c["n"] += 1
-        c["ok"] += int(res.ok)
-        if progress:
-            progress(i + 1, n)
-    return {"n": n, "seed": seed, "budget_s": budget_s, "success_rate": round(ok / n, 4), **_percentiles(times),
-            "targets": {"p50_ms": 50, "p95_ms": 200}, "per_class": per_class, "candidate_outcomes": dict(outcomes),
-            "collision": collision_rate(seed=seed)}
+    with rrt.use_fast(True):
+        planner.plan(handover_request(np.random.default_rng(seed + 10**6), "pinch-side"))  # warm-up (imports, caches)
+        rrt.sphere_scene(CollisionScene())  # the sphere model's own caches (fitted spheres, kinematics)
+        times, result = _handover_pass(planner, n, seed, budget_s, progress, 0, total)
+    out = {"fast_model": True, "n": n, "seed": seed, "budget_s": budget_s, **result, "targets": {"p50_ms": 50, "p95_ms": 200}}
+    if compare_naive:
+        naive_planner = Planner(settings or PlannerSettings(seed=seed))
+        with rrt.use_fast(False):
+            naive_planner.plan(handover_request(np.random.default_rng(seed + 10**6), "pinch-side"))
+            naive_times, naive = _handover_pass(naive_planner, n, seed, budget_s, progress, n, total)
+        naive.pop("per_class")
+        naive.pop("candidate_outcomes")
+        out["naive"] = naive
+        out["ratio_p50"] = _ratio(naive_times, times)
+    out["collision"] = collision_rate(seed=seed)
+    return out
 
 
 if __name__ == "__main__":
@@ -189,9 +297,11 @@ if __name__ == "__main__":
     ap.add_argument("-n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit", type=float, default=1.0)
+    ap.add_argument("--compare-naive", action="store_true")
     a = ap.parse_args()
     try:
-        result = run_mbm(a.mbm, a.time_limit) if a.mbm else run_handover(a.n, a.seed)
+        result = (run_mbm(a.mbm, a.time_limit, compare_naive=a.compare_naive) if a.mbm
+                  else run_handover(a.n, a.seed, compare_naive=a.compare_naive))
     except ValueError as exc:  # bad input: one line, no traceback
         sys.exit(f"planner bench: {' '.join(str(exc).split())}")
     print(json.dumps(result, indent=2))

@@ -13,6 +13,24 @@ default: less than a finger's 2 cm thickness, so neither a finger nor a padded h
 can pass through the other between two checks). :func:`segment_free` applies the same bound
 per segment with the tighter weighted sum, and tests recheck paths at a finer step.
 
+Fast checks (issue 20). RRT-Connect and OMPL's simplifier search with the sphere model of
+the Panda (services/planner/spheres.py) through a Python MotionValidator: a whole edge's states,
+at exactly the step :func:`segment_free` takes, in one numpy batch. A state the spheres call
+free is free under the meshes (they cover them); a state where the spheres touch is asked of the
+exact model before the edge is refused, so the fast search refuses nothing the exact one would
+take and the handover scenes plan no worse. Single states (OMPL's sampled states, start and
+goal) go straight to the exact check, which is cheaper than one numpy batch of one. The exact
+mesh check stays the judge: the final path must pass :func:`path_free`; if it ever refuses a
+path the fast search accepted, that is a bug of the cover, counted in ``STATS.judge_refused``,
+and the exact search runs instead. The straight segment first try stays exact.
+
+The fast search is OFF by default (``FAST_DEFAULT``), because it measured no faster: in numpy a
+sphere batch costs about 8-15 us per state (forward kinematics, sphere-obstacle and
+sphere-sphere tests, a few hundred us of per-call overhead on top), against about 7 us for
+coal's exact check of one state, and RRT-Connect's edges here are short (median 30-60 states at
+the 1 cm step). ``plan(..., fast=True)`` or ``use_fast(True)`` turns it on;
+``handover planner bench --compare-naive`` measures both in one run.
+
 OMPL objects live only inside :func:`plan` (nanobind warns about leaks when they outlive the
 interpreter) and the validity checker does the minimum in Python: hand the 7 values to
 CollisionScene.checker's unchecked test.
@@ -20,9 +38,11 @@ CollisionScene.checker's unchecked test.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import time
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,7 +121,7 @@ def segment_free(scene: CollisionScene, qa, qb, resolution_m: float = DEFAULT_RE
     return True
 
 
-@functools.lru_cache(maxsize=512)
+@functools.lru_cache(maxsize=4096)
 def _bisection_order(n: int) -> tuple[int, ...]:
     """Interior points 1..n-1 of an n-step segment, coarse first (bit-reversed order)."""
     bits = max(1, (n - 1).bit_length())
@@ -112,6 +132,54 @@ def path_free(scene: CollisionScene, path: np.ndarray, resolution_m: float = DEF
               width: float = GRIPPER_WIDTH_MAX) -> bool:
     """Every segment of a waypoint path (N, 7) is collision-free at ``resolution_m``."""
     return all(segment_free(scene, a, b, resolution_m, width) for a, b in zip(path[:-1], path[1:]))
+
+
+@dataclass
+class FastStats:
+    """What the fast search did in this process (the bench and the tests read it)."""
+
+    fast_searches: int = 0
+    """Searches run with the sphere model."""
+    judge_refused: int = 0
+    """Paths the fast search returned that the exact judge refused (each one a bug of the
+    cover; the exact search ran instead)."""
+    unavailable: int = 0
+    """Searches that could not use the sphere model (an obstacle it has no check for)."""
+
+
+STATS = FastStats()
+FAST_DEFAULT = False
+"""Whether plan() searches with the sphere model unless told (see the module docstring)."""
+_FAST = [FAST_DEFAULT]
+
+
+@contextlib.contextmanager
+def use_fast(on: bool):
+    """Within the block, searches use the sphere model (True) or the exact meshes only."""
+    before = _FAST[0]
+    _FAST[0] = bool(on)
+    try:
+        yield
+    finally:
+        _FAST[0] = before
+
+
+_SPHERE_SCENES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def sphere_scene(scene: CollisionScene, width: float = GRIPPER_WIDTH_MAX):
+    """The sphere model of an exact scene (same obstacles, same self pairs), built once per
+    scene and width; None when the scene has an obstacle the sphere model cannot check."""
+    from handover.services.planner.spheres import SphereScene
+
+    per = _SPHERE_SCENES.setdefault(scene, {})
+    key = round(float(width), 9)
+    if key not in per:
+        try:
+            per[key] = SphereScene.from_collision_scene(scene, width)
+        except ValueError:
+            per[key] = None
+    return per[key]
 
 
 @dataclass
@@ -126,15 +194,24 @@ class JointPlan:
     simplify_s: float = 0.0
     direct: bool = False
     """True when the straight segment start -> goal was free (no search needed)."""
+    checks: int = 0
+    """Collision checks of states the search made (sphere-model states and exact ones)."""
+    fast: bool = False
+    """True when the search ran on the sphere model (and its path passed the exact judge)."""
 
 
 def plan(scene: CollisionScene, q_start, q_goal, time_limit_s: float, resolution_m: float = DEFAULT_RESOLUTION_M,
-         simplify_s: float = 0.05, width: float = GRIPPER_WIDTH_MAX, seed: int | None = None) -> JointPlan:
+         simplify_s: float = 0.05, width: float = GRIPPER_WIDTH_MAX, seed: int | None = None,
+         fast: bool | None = None) -> JointPlan:
     """A collision-free joint path from q_start to q_goal, or the reason there is none.
 
     The straight segment is tried first (it is what most handover standoffs need, and costs a
     few hundred checks); otherwise RRT-Connect searches for up to ``time_limit_s`` and the
-    solution is shortcut by OMPL's simplifier for up to ``simplify_s``."""
+    solution is shortcut by OMPL's simplifier for up to ``simplify_s``. ``fast`` (default: as
+    ``use_fast`` says, else ``FAST_DEFAULT``) searches with the sphere model; the exact meshes
+    judge its path."""
+    if not (isinstance(resolution_m, (int, float)) and math.isfinite(resolution_m) and resolution_m > 0):
+        raise ValueError(f"resolution_m must be a positive length in metres, got {resolution_m!r}")
     qs, qg = np.asarray(q_start, dtype=float), np.asarray(q_goal, dtype=float)
     for name, q in (("start", qs), ("goal", qg)):
         if q.shape != (7,) or not np.all(np.isfinite(q)):
@@ -148,7 +225,22 @@ def plan(scene: CollisionScene, q_start, q_goal, time_limit_s: float, resolution
         return JointPlan(True, np.stack([qs, qg]), plan_s=time.perf_counter() - t0, direct=True)
     if time_limit_s <= 0:
         return JointPlan(False, reason="no time left for the search")
-    return _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0)
+    fast = _FAST[0] if fast is None else bool(fast)
+    spheres = sphere_scene(scene, width) if fast else None
+    if fast and spheres is None:
+        STATS.unavailable += 1
+    if spheres is None:
+        return _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0)
+    STATS.fast_searches += 1
+    res = _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, spheres)
+    if not res.ok or path_free(scene, res.path, resolution_m, width):
+        res.fast = res.ok
+        return res
+    STATS.judge_refused += 1  # a bug of the cover: the exact search decides instead
+    left = time_limit_s - (time.perf_counter() - t0)
+    if left <= 0:
+        return JointPlan(False, reason="the exact check refused the fast path and no time was left", plan_s=res.plan_s)
+    return _rrt_connect(scene, qs, qg, left, resolution_m, simplify_s, width, seed, t0)
 
 
 _SEEDED: list[int] = []
@@ -162,7 +254,57 @@ def _seed_once(ou, seed: int | None) -> None:
         _SEEDED.append(int(seed))
 
 
-def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0) -> JointPlan:
+PROBES = 6
+"""Exact checks of the coarsest states of an edge before its sphere batch (see _edge_checker)."""
+
+
+def _edge_checker(spheres, exact, resolution_m: float):
+    """(qa, qb) -> True when the straight segment's states are free: the states
+    :func:`segment_free` would check (qb included, qa assumed checked).
+
+    Why three steps. Most edges RRT-Connect tries are blocked, and a blocked edge is usually
+    refused by one of its coarsest states: a few exact checks (about 7 us each) refuse it for
+    less than one numpy batch costs (a few hundred us, nearly all of it per-call overhead). So
+    the goal end and the bisection-order coarsest states go to the exact model first; then the
+    sphere model takes all the states in one batch, and the exact model confirms only the
+    states where the spheres touch."""
+    lever = LEVER
+
+    def free(qa: np.ndarray, qb: np.ndarray) -> bool:
+        n = max(1, math.ceil(float(lever @ np.abs(qb - qa)) / resolution_m))
+        d = qb - qa
+        probes = (n, *_bisection_order(n)[:PROBES - 1]) if n > 1 else (n,)
+        for k in probes:
+            if exact(qa + (k / n) * d):
+                return False
+        if n <= PROBES:
+            return True
+        touched = spheres.edge_collides(qa, qb, n)
+        if touched.size == 0:
+            return True
+        done = set(probes)
+        for k in _coarse_first(touched, n):
+            if k not in done and exact(qa + (k / n) * d):
+                return False
+        return True
+
+    return free
+
+
+def _coarse_first(ks: np.ndarray, n: int) -> list[int]:
+    """The touched indices in bisection order (coarse first); the goal end n comes first."""
+    return [int(k) for k in ks[np.argsort(_bisection_rank(n)[ks], kind="stable")]]
+
+
+@functools.lru_cache(maxsize=4096)
+def _bisection_rank(n: int) -> np.ndarray:
+    """rank[k]: where state k of an n-step segment comes in bisection order (n: first)."""
+    rank = np.full(n + 1, -1, dtype=int)
+    rank[list(_bisection_order(n))] = np.arange(1, n) if n > 1 else []
+    return rank
+
+
+def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, spheres=None) -> JointPlan:
     from ompl import base as ob
     from ompl import geometric as og
     from ompl import util as ou
@@ -176,14 +318,35 @@ def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, s
         bounds.setHigh(i, float(Q_MAX[i]))
     space.setBounds(bounds)
     ss = og.SimpleSetup(space)
-    collides = scene.checker(width)
+    checker = scene.checker(width)
+    exact_calls = [0]  # exact checks, for checks-per-second figures (one increment: ~1 % of a check)
+
+    def collides(q) -> bool:
+        exact_calls[0] += 1
+        return checker(q)
 
     def valid(state) -> bool:
-        return not collides(state[0:7])
+        exact_calls[0] += 1
+        return not checker(state[0:7])
 
     ss.setStateValidityChecker(valid)
     si = ss.getSpaceInformation()
     si.setStateValidityCheckingResolution(joint_step(resolution_m) / space.getMaximumExtent())
+    validator = None
+    if spheres is not None:
+        edge_free = _edge_checker(spheres, collides, resolution_m)
+        checked_before = spheres.checked
+
+        class EdgeValidator(ob.MotionValidator):
+            """A whole edge in one sphere-model batch (see the module docstring)."""
+
+            def checkMotion(self, s1, s2, *last_valid):
+                if last_valid:  # the (s1, s2, lastValid) form: RRT-Connect and the simplifier do not call it
+                    raise NotImplementedError("the sphere-model motion validator answers only checkMotion(s1, s2)")
+                return edge_free(np.array(s1[0:7]), np.array(s2[0:7]))
+
+        validator = EdgeValidator(si)
+        si.setMotionValidator(validator)
     start, goal = space.allocState(), space.allocState()
     for i in range(7):
         start[i], goal[i] = float(qs[i]), float(qg[i])
@@ -191,8 +354,13 @@ def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, s
     ss.setPlanner(og.RRTConnect(si))
     status = ss.solve(time_limit_s)
     plan_s = time.perf_counter() - t0
+
+    def checks() -> int:
+        return exact_calls[0] + (spheres.checked - checked_before if spheres is not None else 0)
+
     if not ss.haveExactSolutionPath():
-        return JointPlan(False, reason=f"RRT-Connect found no path in {time_limit_s:.2f} s ({status})", plan_s=plan_s)
+        return JointPlan(False, reason=f"RRT-Connect found no path in {time_limit_s:.2f} s ({status})", plan_s=plan_s,
+                         checks=checks())
     path = ss.getSolutionPath()
     t1 = time.perf_counter()
     if simplify_s > 0:
@@ -200,4 +368,5 @@ def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, s
     states = path.getStates()
     out = np.array([[s[i] for i in range(7)] for s in states])
     out[0], out[-1] = qs, qg
-    return JointPlan(True, out, plan_s=plan_s, simplify_s=time.perf_counter() - t1)
+    del validator
+    return JointPlan(True, out, plan_s=plan_s, simplify_s=time.perf_counter() - t1, checks=checks())
