@@ -1,5 +1,7 @@
 """The block measured from the crop (services/classifier/block.py): rendered crops of known boxes."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -155,6 +157,31 @@ def test_the_measured_block_on_unseen_subjects_beats_the_nominal_place_at_the_me
     from handover.services.classifier.training.evaluate import evaluate_block
 
     r = evaluate_block(GraspModel.load(DEFAULT_MODEL), first_subject=10, subjects=1, per_class=2)
-    assert r["measured"] >= 0.7 * r["n"]
+    # some crops are measured (faces that fingers cover are refused: they fall back on the
+    # nominal place), the measured ones and the place the tasker uses beat the nominal place
+    assert r["measured"] >= 0.3 * r["n"]
     assert r["position_cm"]["p50"] < r["nominal_position_cm"]["p50"]
+    assert r["used_position_cm"]["p50"] < r["nominal_position_cm"]["p50"]
     assert r["size_mm"]["p50"] < 10.0
+
+
+def test_a_face_the_points_do_not_fill_is_fingers_and_measures_nothing(monkeypatch):
+    # two crops the closed-loop bench captured with the world's truth (seed 0, attentive; see
+    # tests/data/block_crops.npz): a 2.5 cm block hidden in a pinch, where RANSAC's front face
+    # lies on the fingers, and a 3.4 x 4.9 x 3.8 cm block seen whole
+    from handover.services.classifier import block
+
+    data = np.load(Path(__file__).parent / "data" / "block_crops.npz")
+
+    def fit(name):
+        return fit_block(data[f"{name}_points"].astype(float), data[f"{name}_T_wrist"], data[f"{name}_nominal"])
+
+    def error(f, name):
+        return float(np.linalg.norm(f.T[:3, 3] - data[f"{name}_T_true"][:3, 3]))
+
+    face = fit("face")
+    assert face is not None and face.fill >= block.FILL_MIN and error(face, "face") < 0.006
+    assert fit("fingers") is None
+    monkeypatch.setattr(block, "FILL_MIN", 0.0)  # without the rule: a box on the fingers, cm off
+    fingers = fit("fingers")
+    assert fingers is not None and fingers.fill < 0.3 and error(fingers, "fingers") > 0.03

@@ -120,3 +120,26 @@ def test_gripper_clears_the_hand_at_the_canonical_grasp(label):
         # and it does grasp the block: the TCP is inside it
         local = np.linalg.inv(T_obj) @ np.append(g.pose[:3, 3], 1.0)
         assert np.all(np.abs(local[:3]) <= st.pose.block.half + 1e-9)
+
+
+def test_the_people_the_world_draws_do_not_depend_on_the_robots_grasp_depth(monkeypatch):
+    from handover.shared import taxonomy
+    from handover.world import poses
+    from handover.world.hand import HandModel
+
+    hand = HandModel(subject(0, 3))
+
+    def draw():
+        out = []
+        for label in HOLDING_CLASSES:
+            for k in range(6):
+                p = poses.sample_pose(label, hand, "right", np.random.default_rng([7, HOLDING_CLASSES.index(label), k]))
+                out.append((p.block.size.copy(), p.block.center.copy(), p.angles.copy()))
+        return out
+
+    before = draw()
+    monkeypatch.setattr(taxonomy, "GRASP_DEPTH_MAX", 0.0)  # the robot's grasps at the face
+    for (s0, c0, a0), (s1, c1, a1) in zip(before, draw()):
+        np.testing.assert_array_equal(s0, s1)
+        np.testing.assert_array_equal(c0, c1)
+        np.testing.assert_array_equal(a0, a1)

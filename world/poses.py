@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handover.shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES, canonical_grasp
+from handover.shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES, canonical_grasp, extent_along
 from handover.world.hand import JOINT_LIMITS, HandModel, check_side, mirror, rot_x, rot_z
 
 CONTACT_TOL = 0.0008
@@ -54,6 +54,11 @@ BLOCK_MIN, BLOCK_MAX = 0.025, 0.06
 """Block edge lengths (m): 2.5-6 cm cubes and cuboids."""
 GRIPPER_CLEARANCE = 0.003
 """The free side must leave this much room (m) around a coarse gripper envelope."""
+FREE_SIDE_DEPTH = 0.015
+"""How deep the coarse gripper of the free-side check sits in the block: this far (m) past the
+block's extent along the approach, at most 40 % of it. The world's own rule, not the robot's
+grasp (handover.shared.taxonomy.GRASP_DEPTH_MAX, the same today): the people the bench draws
+must not change when the robot's policy does."""
 _SEG_SAMPLES = 24
 _DEG = np.pi / 180.0
 PINCH_AXIS = np.array([0.8, -0.35, -0.45]) / np.linalg.norm([0.8, -0.35, -0.45])
@@ -351,7 +356,10 @@ def _free_side_ok(label: str, angles: np.ndarray, blk: Block, solver: _Solver, u
     Franka hand (its body, 3.7-13 cm behind the TCP, 21 x 6.4 cm, and two fingers) at the
     class's canonical grasp keeps ``GRIPPER_CLEARANCE`` from every skin capsule."""
     g = canonical_grasp(label, np.eye(4), "right", blk.pose(), blk.size, up)  # up: in the wrist frame
-    T, w = g.pose, g.width
+    T, w = g.pose.copy(), g.width
+    # the coarse gripper sits at the world's own depth (FREE_SIDE_DEPTH), not at the robot's
+    z, deep = T[:3, 2], extent_along(blk.rotation, blk.size, T[:3, 2])
+    T[:3, 3] = blk.pose()[:3, 3] - z * (0.5 * deep - min(FREE_SIDE_DEPTH, 0.4 * deep))
     boxes = [
         (np.array([0.0, 0.0, -0.083]), np.array([0.034, 0.106, 0.047])),
         (np.array([0.0, 0.5 * w + 0.009, -0.018]), np.array([0.011, 0.009, 0.028])),

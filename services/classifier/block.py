@@ -14,7 +14,7 @@ How (all in the camera frame, then handed to the base frame):
    and on the block's side of the palm: more than ``palm_half_thickness`` out of the palm plane
    (wrist frame z). The palm and the extended fingers lie in that plane; curled fingertips that
    touch the block stay in the candidates and are dealt with by the robust extents below.
-2. **One cluster.** Thinned evenly to ``MAX_POINTS``, then cut again to 3/4 of the search
+2. **One cluster.** Thinned at random to ``MAX_POINTS``, then cut again to 3/4 of the search
    radius around the candidates' median (a forearm or a finger at the edge of the search ball).
 3. **Faces.** A cuboid shows the camera one to three faces. RANSAC finds the plane with most
    candidates (the front face, within ``PLANE_TOL``); among the rest, a second plane square to
@@ -38,8 +38,13 @@ How (all in the camera frame, then handed to the base frame):
    fingers continued it), the spread of that guess: a length uniform over the block range has
    a standard deviation of (max - min) / sqrt(12), and the centre moves by half of it.
 
-No block (None) when fewer than ``min_points`` candidates remain or a fitted extent falls outside
-the block range by more than the percentile slack: a guess is worse than the nominal place.
+7. **Faces, not fingers.** Each fitted face's points must cover at least ``FILL_MIN`` of its
+   rectangle (``_fill``): a small block hidden in a pinch leaves RANSAC the fingers, which give
+   a plane within the tolerance in strips, and a box fitted to them puts the gripper on them.
+
+No block (None) when fewer than ``min_points`` candidates remain, a fitted extent falls outside
+the block range by more than the percentile slack, or a face is not filled: a guess is worse
+than the nominal place.
 """
 
 from __future__ import annotations
@@ -69,9 +74,22 @@ GAP = 0.004
 """m: a gap this wide between face points along an axis ends the face (the Kinect samples a
 surface at 0.6-1 m every 1.5-2.5 mm)."""
 MAX_POINTS = 400
-"""Candidates beyond this are thinned evenly (a 6 cm face at 0.6 m is ~1500 pixels): a few
+"""Candidates beyond this are thinned at random (a 6 cm face at 0.6 m is ~1500 pixels): a few
 hundred points, 3-4 mm apart on a face, fix its plane and its extents to about their spacing,
 and keep the fit under a millisecond beside the network's ~8 ms per frame."""
+FILL_MIN = 0.7
+"""A fitted face whose points cover its rectangle less evenly than this (``_fill``) is refused:
+no block. Why: a face of the block seen by the camera is covered evenly by its points, while a
+"face" RANSAC found on fingers (curved, with gaps between them) is a few strips. On the
+closed-loop bench (seed 0, 40 attentive pinch trials, 1,962 crops captured with the world's
+truth), 282 of 1,009 fits were more than 2.5 cm off the block, mostly small blocks hidden in the
+pinch with the box fitted to the fingers; at 0.7, 545 fits are kept, 89 of them that far off,
+and with the nominal place for the others the place used is that far off 175 times instead of
+282. 100 attentive trials (seed 0): 65 successes and 19 trials with a contact without the rule,
+71 and 19 with it (and with a cruder fill at 0.3 / 0.5 / 0.7: 70 / 74 / 73 successes)."""
+FILL_PER_CELL = 3.0
+"""Points per cell of ``_fill`` were they spread evenly: a cell of an evenly sampled face is
+then empty with probability e^-3 = 5 % (points at random) or never (a pixel grid)."""
 RANSAC_ITERS = 64
 """Minimal samples per plane. With half the candidates on the face, a 3-point sample is all on
 it with probability 1/8, so 64 samples miss it with probability (7/8)^64 = 2e-4."""
@@ -90,6 +108,8 @@ class BlockFit:
     n_points: int
     hidden_axis: int | None
     """The axis whose length was guessed (seen only as its front face), or None."""
+    fill: float = 1.0
+    """The least share of a fitted face's rectangle its points cover (``_fill``)."""
 
 
 def _ransac_plane(P: np.ndarray, rng: np.random.Generator, tol: float, iters: int,
@@ -168,14 +188,14 @@ def fit_block(points: np.ndarray, T_wrist: np.ndarray, nominal: np.ndarray, sear
     C = P[near & off_palm]
     if len(C) < min_points:
         return None
-    if len(C) > MAX_POINTS:  # an even thinning: the faces keep their extents, the fit its cost
-        C = C[:: -(-len(C) // MAX_POINTS)]
+    rng = np.random.default_rng(len(C))  # deterministic per crop
+    if len(C) > MAX_POINTS:  # a random thinning: the faces keep their extents, the fit its cost
+        C = C[np.sort(rng.choice(len(C), MAX_POINTS, replace=False))]
     med = np.median(C, axis=0)
     C = C[np.einsum("ij,ij->i", C - med, C - med) <= (search_radius * 0.75) ** 2]
     if len(C) < min_points:
         return None
 
-    rng = np.random.default_rng(len(C))  # deterministic per crop
     toward = -C.mean(axis=0)  # towards the camera (at the origin)
     f1 = _ransac_plane(C, rng, plane_tol, RANSAC_ITERS)
     if f1 is None or f1[2].sum() < min_points:
@@ -241,7 +261,30 @@ def fit_block(points: np.ndarray, T_wrist: np.ndarray, nominal: np.ndarray, sear
     sigma_guess = math.sqrt(guessed) * (hi - lo) / math.sqrt(12.0) / 2.0
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, R @ c
-    return BlockFit(T, size, float(math.hypot(sigma_fit, sigma_guess)), len(faces), hidden)
+    fills = [_fill(F1 @ n2, F1 @ n3, (a2, b2), (a3, b3))]
+    if F2 is not None and hidden is None:  # face 2 measured the depth: it must be a face too
+        fills.append(_fill(F2 @ n1, F2 @ n3, (a1, d1), (a3, b3)))
+    fill = min(fills)
+    if fill < FILL_MIN:
+        return None
+    return BlockFit(T, size, float(math.hypot(sigma_fit, sigma_guess)), len(faces), hidden, fill)
+
+
+def _fill(u: np.ndarray, v: np.ndarray, ru: tuple[float, float], rv: tuple[float, float]) -> float:
+    """How evenly a face's points ``(u, v)`` cover its rectangle ``ru`` x ``rv`` (its extents in
+    face coordinates): the rectangle cut into square cells that would hold ``FILL_PER_CELL``
+    points each if the points were spread evenly, the share of cells holding one. A face seen
+    whole fills nearly all of them, whatever the camera's sampling, the slant and the thinning;
+    fingers, or a face half hidden, leave cells empty."""
+    du, dv = ru[1] - ru[0], rv[1] - rv[0]
+    if len(u) < 3 or du <= 0 or dv <= 0:
+        return 0.0
+    cell = math.sqrt(FILL_PER_CELL * du * dv / len(u))
+    nu, nv = max(1, round(du / cell)), max(1, round(dv / cell))
+    iu = np.floor((u - ru[0]) / du * nu).astype(int)
+    iv = np.floor((v - rv[0]) / dv * nv).astype(int)
+    ok = (iu >= 0) & (iu < nu) & (iv >= 0) & (iv < nv)
+    return len(set(zip(iu[ok].tolist(), iv[ok].tolist()))) / float(nu * nv)
 
 
 # -- the fingers around the block ---------------------------------------------------------------
