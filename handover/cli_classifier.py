@@ -67,6 +67,8 @@ def evaluate(
     subjects: Annotated[int, typer.Option(help="--block: how many subjects.")] = 4,
     per_class: Annotated[int, typer.Option(help="--block: scenes per holding class and subject.")] = 4,
     seed: Annotated[int, typer.Option(help="--block: seed of the scenes.")] = 0,
+    depth_mode: Annotated[str, typer.Option(help="--block: the Kinect depth mode the crops are rendered in "
+                                                 "(NFOV_UNBINNED, as the dataset; WFOV_2X2BINNED, as the closed-loop bench).")] = "NFOV_UNBINNED",
     as_json: JsonOpt = False,
 ) -> None:
     """Accuracy, per-class accuracy, confusion matrix (Fig. 6a) and object detection rate (Fig. 6b);
@@ -76,11 +78,14 @@ def evaluate(
 
     net = GraspModel.load(model or DEFAULT_MODEL)
     if block:
-        result = ev.evaluate_block(net, first_subject, subjects, per_class, seed)
+        try:
+            result = ev.evaluate_block(net, first_subject, subjects, per_class, seed, depth_mode)
+        except ValueError as exc:  # an unknown depth mode
+            raise typer.BadParameter(str(exc), param_hint="--depth-mode") from None
         if as_json:
             print(json.dumps(result))
             return
-        table = Table(title=f"measured block, subjects {first_subject}-{first_subject + subjects - 1} "
+        table = Table(title=f"measured block, subjects {first_subject}-{first_subject + subjects - 1}, {result['depth_mode']} "
                             f"({result['measured']} of {result['n']} crops measured)")
         for col in ("class", "n", "measured", "position p50 / p90 (cm)", "size p50 / p90 (mm)"):
             table.add_column(col)

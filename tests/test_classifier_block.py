@@ -185,3 +185,13 @@ def test_a_face_the_points_do_not_fill_is_fingers_and_measures_nothing(monkeypat
     monkeypatch.setattr(block, "FILL_MIN", 0.0)  # without the rule: a box on the fingers, cm off
     fingers = fit("fingers")
     assert fingers is not None and fingers.fill < 0.3 and error(fingers, "fingers") > 0.03
+
+
+def test_the_block_evaluation_renders_in_the_mode_it_is_given():
+    from handover.services.classifier.training.evaluate import evaluate_block
+
+    net = GraspModel.load(DEFAULT_MODEL)
+    r = evaluate_block(net, first_subject=10, subjects=1, per_class=1, depth_mode="WFOV_2X2BINNED")
+    assert r["depth_mode"] == "WFOV_2X2BINNED" and r["n"] > 0
+    with pytest.raises(ValueError, match="unknown depth mode"):
+        evaluate_block(net, first_subject=10, subjects=1, per_class=1, depth_mode="NFOV_4X4")

@@ -189,26 +189,29 @@ def classify_scene(core, sc, rng: np.random.Generator, side: str = "right"):
     return {e.side: e for e in core.classify(DepthFrame(stamp_ns=0, depth=depth), body_frame(tracked, 0), info)}.get(side)
 
 
-def evaluate_block(model, first_subject: int = 10, subjects: int = 4, per_class: int = 4, seed: int = 0) -> dict:
+def evaluate_block(model, first_subject: int = 10, subjects: int = 4, per_class: int = 4, seed: int = 0,
+                   depth_mode: str = "NFOV_UNBINNED") -> dict:
     """The measured block against the truth on unseen subjects: for each holding class, fresh
     scenes of ``subjects`` subjects from ``first_subject`` on (the shipped model trained on the
     first ten), rendered around the tracked hand, run through the service's own core. Reports
     the position error (cm) and size error (mm, per side) at p50 and p90, the share of crops
     measured, the same position error of the nominal place (the fallback) for comparison, and
     that of the place the tasker uses (measured when its sigma is within TaskerSettings'
-    ``block_sigma_max_m``, else nominal)."""
+    ``block_sigma_max_m``, else nominal). ``depth_mode``: the Kinect mode the crops are rendered
+    in (the dataset's NFOV unbinned; the closed-loop bench's camera runs WFOV_2X2BINNED, with a
+    quarter of the pixels per degree, so fewer points per face)."""
     from handover.services.classifier.core import Classifier
     from handover.shared.geometry import pose_matrix
     from handover.shared.settings import TaskerSettings
     from handover.shared.taxonomy import CANONICAL_FRAMES, _mirror
-    from handover.world.camera import NFOV_UNBINNED
+    from handover.world.camera import depth_mode as mode_named
     from handover.world.dataset import _hand
     from handover.world.poses import sample_pose
     from handover.world.scene import sample_scene
 
     max_sigma = TaskerSettings().block_sigma_max_m
     core = Classifier(model)
-    mode = NFOV_UNBINNED
+    mode = mode_named(depth_mode)
     rows = []
     for subj in range(first_subject, first_subject + subjects):
         hand = _hand(seed, subj)
@@ -233,6 +236,7 @@ def evaluate_block(model, first_subject: int = 10, subjects: int = 4, per_class:
                              "classified": est.label if est is not None else None})
     measured = [r for r in rows if r["err"] is not None]
     out = {"n": len(rows), "measured": len(measured), "first_subject": first_subject, "subjects": subjects, "seed": seed,
+           "depth_mode": mode.name,
            "position_cm": _percentiles([100 * r["err"]["position"] for r in measured]),
            "size_mm": _percentiles([1000 * v for r in measured for v in r["err"]["size"]]),
            "sigma_cm": _percentiles([100 * r["err"]["sigma"] for r in measured]),
