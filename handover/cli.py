@@ -32,7 +32,48 @@ from handover.shared.runtime import stop_on_signals
 from handover.shared.settings import Settings
 from handover.shared.topics import SERVICES
 
-app = typer.Typer(
+def input_error_lines(exc: BaseException) -> list[str] | None:
+    """The lines to print for an error of the user's input (a bad recording, a bad model, a bad
+    ``HANDOVER_*`` value), or None for anything else (a bug: its traceback is worth having).
+    Each of these names the file or the setting and the problem already."""
+    from pydantic import ValidationError
+    from pydantic_settings import SettingsError
+
+    from handover.shared.feed.contract import FeedError
+    from handover.shared.settings import settings_errors
+
+    if isinstance(exc, (ValidationError, SettingsError)):
+        return settings_errors(exc)
+    if isinstance(exc, FeedError):
+        return [str(exc)]
+    if type(exc).__name__ == "ModelError" and type(exc).__module__.endswith("classifier.model"):
+        return [str(exc)]  # by name: importing the classifier's module here would load onnxruntime
+    return None
+
+
+class _App(typer.Typer):
+    """The command group, run so that bad input ends in one line on stderr and exit status 2,
+    not a traceback, and a mistyped ``HANDOVER_*`` variable is named before the command runs."""
+
+    def __call__(self, *args, **kwargs):
+        import os
+
+        from handover.shared.settings import unknown_settings
+
+        for line in unknown_settings(os.environ):
+            stderr().print(f"warning: {line}", highlight=False, markup=False)
+        try:
+            return super().__call__(*args, **kwargs)
+        except Exception as exc:
+            lines_ = input_error_lines(exc)
+            if lines_ is None:
+                raise
+            for line in lines_:
+                stderr().print(f"error: {line}", highlight=False, markup=False)
+            raise SystemExit(2) from None
+
+
+app = _App(
     help="Reactive human-to-robot handovers (Yang et al., IROS 2020): grasp classification, "
     "planning and a reactive executive as processes over Zenoh.",
     no_args_is_help=True,

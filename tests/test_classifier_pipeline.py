@@ -96,3 +96,33 @@ def test_the_shipped_model_matches_its_card_and_its_checkpoint(tmp_path):
     torch_model, _ = load_checkpoint(DEFAULT_MODEL.with_suffix(".pt"))
     ref = _torch_logits(torch_model, arrays["points"], arrays["R_base_camera"])
     assert np.abs(logits - ref).max() <= 1e-4 and np.array_equal(pred, ref.argmax(1))
+
+
+@pytest.mark.parametrize("points_dim,classes,why", [(512, 3, "logits of shape"), (256, 7, "does not run on this build's inputs")])
+def test_a_model_whose_card_matches_but_whose_graph_does_not_is_refused_at_load(tmp_path, points_dim, classes, why):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    from handover.services.classifier.arch import INPUT_NAMES
+
+    # a graph with this build's input names whose shapes or class count are not this build's:
+    # the logits are the points' mean over the cloud, tiled to ``classes`` columns
+    ins = [helper.make_tensor_value_info("points", TensorProto.FLOAT, ["batch", points_dim, 3])]
+    ins += [helper.make_tensor_value_info(n, TensorProto.INT64, None) for n in INPUT_NAMES[1:]]
+    out = helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["batch", classes])
+    reps = helper.make_tensor("reps", TensorProto.INT64, [2], [1, -(-classes // 3)])
+    nodes = [helper.make_node("ReduceMean", ["points"], ["m"], axes=[1], keepdims=0),
+             helper.make_node("Tile", ["m", "reps"], ["t"]),
+             helper.make_node("Slice", ["t", "starts", "ends", "axes"], ["logits"])]
+    consts = [reps, helper.make_tensor("starts", TensorProto.INT64, [1], [0]),
+              helper.make_tensor("ends", TensorProto.INT64, [1], [classes]), helper.make_tensor("axes", TensorProto.INT64, [1], [1])]
+    graph = helper.make_graph(nodes, "not-this-build", ins, [out], initializer=consts)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    bad = tmp_path / "model.onnx"
+    onnx.save(model, bad)
+    card = json.loads(card_path(DEFAULT_MODEL).read_text())
+    card_path(bad).write_text(json.dumps(card | {"sha256": sha256(bad)}))  # the card matches the file
+    with pytest.raises(ModelError, match=why) as err:
+        GraspModel.load(bad)
+    assert str(bad) in str(err.value)

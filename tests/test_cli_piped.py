@@ -81,3 +81,28 @@ def test_run_says_its_errors_on_stderr(tmp_path):
         assert out.stdout == "", (args, out.stdout)
         flat = " ".join(out.stderr.replace("\u2502", " ").split())
         assert all(w in flat for w in words), (args, out.stderr)
+
+
+def _env_handover(*args: str, **env: str) -> subprocess.CompletedProcess:
+    full = {k: v for k, v in os.environ.items() if not k.startswith("HANDOVER_")} | env
+    return subprocess.run([sys.executable, "-m", "handover.cli", *args], stdin=subprocess.DEVNULL, capture_output=True,
+                          text=True, timeout=60, env=full)
+
+
+def test_bad_files_and_settings_end_in_one_line_and_status_2_not_a_traceback(tmp_path):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not a recording")
+    cases = [
+        (("classifier", "eval", "--feed", str(garbage)), {}, f"{garbage}: not an MCAP file"),
+        (("classifier", "eval", "--feed", str(garbage), "--model", str(garbage)), {}, "garbage.json: model card missing or not JSON"),
+        (("status",), {"HANDOVER_HEARTBEAT_S": "inf"}, "bad setting heartbeat_s: Input should be a finite number (got 'inf')"),
+        (("status",), {"HANDOVER_BUS__CONNECT": "not json"}, 'error parsing value for field "bus"'),
+    ]
+    for args, env, said in cases:
+        out = _env_handover(*args, **env)
+        assert out.returncode == 2, (args, env, out.stderr)
+        assert "Traceback" not in out.stderr and said in out.stderr, (args, env, out.stderr)
+        assert out.stdout == "", out.stdout
+    # a mistyped variable is named, with the setting it was likely meant for, and the command runs
+    out = _env_handover("--version", HANDOVER_HEARTBEATS="1")
+    assert out.returncode == 0 and "HANDOVER_HEARTBEATS is no setting" in out.stderr and "HANDOVER_HEARTBEAT_S" in out.stderr

@@ -47,6 +47,21 @@ def entropy(p: np.ndarray) -> np.ndarray:
     return -(p * np.log(np.clip(p, 1e-12, 1.0))).sum(axis=-1)
 
 
+def _dry_run(path: Path, session) -> None:
+    """One forward pass on a cloud of this build's shape: a model whose card matches but whose
+    graph does not (other input shapes, another class count) is refused at load, with its
+    name, instead of loading and crashing the classifier on the first frame."""
+    from handover.services.classifier.features import network_inputs
+
+    cloud = np.random.default_rng(0).uniform(-0.5, 0.5, (1, N_POINTS, 3)).astype(np.float32)
+    try:
+        out = session.run(None, dict(zip(INPUT_NAMES, network_inputs(cloud))))[0]
+    except Exception as exc:  # onnxruntime's own types: shape, type or name mismatches
+        raise ModelError(f"{path}: does not run on this build's inputs ({' '.join(str(exc).split())[:300]})") from exc
+    if np.shape(out) != (1, len(GRASP_CLASSES)):
+        raise ModelError(f"{path}: gives logits of shape {list(np.shape(out))}, not [1, {len(GRASP_CLASSES)}]")
+
+
 @dataclass
 class GraspModel:
     """An onnxruntime session over the classifier and its card."""
@@ -83,6 +98,7 @@ class GraspModel:
             session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own types for corrupt files
             raise ModelError(f"{path}: onnxruntime cannot load it ({exc})") from exc
+        _dry_run(path, session)
         return cls(path, card, session)
 
     def logits(self, inputs: list[np.ndarray]) -> np.ndarray:
