@@ -117,6 +117,7 @@ def evaluate(
         key = "unseen_subjects" if data is not None else f"feed:{feed.name}"
         card = dict(net.card)
         entry = {k: result[k] for k in ("n", "accuracy", "per_class", "detection_rate", "source")}
+        entry["ece"] = result["calibration"]["ece"]
         if result.get("steady"):
             entry["steady"] = {k: result["steady"][k] for k in ("n", "accuracy", "per_class")}
         card.setdefault("accuracy", {})[key] = entry
@@ -135,6 +136,8 @@ def evaluate(
     if result.get("steady"):
         st = result["steady"]
         table.add_row("steady hand over the table", str(st["n"]), f"{st['accuracy']:.3f}", "")
+    ece = result["calibration"]["ece"]
+    table.add_row(f"expected calibration error ({ev.ECE_BINS} bins)", str(result["n"]), "-" if ece is None else f"{ece:.4f}", "")
     stdout().print(table)
 
 

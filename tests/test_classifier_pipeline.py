@@ -11,7 +11,7 @@ import pytest
 
 import torch  # the `train` extra; make test installs it
 
-from handover.services.classifier.training.evaluate import predict_clouds, score
+from handover.services.classifier.training.evaluate import calibration, predict_clouds, score
 from handover.services.classifier.features import gravity_aligned, network_inputs
 from handover.services.classifier.model import DEFAULT_MODEL, GraspModel, ModelError, card_path, sha256
 from handover.services.classifier.training.export import export, load_checkpoint
@@ -126,3 +126,28 @@ def test_a_model_whose_card_matches_but_whose_graph_does_not_is_refused_at_load(
     with pytest.raises(ModelError, match=why) as err:
         GraspModel.load(bad)
     assert str(bad) in str(err.value)
+
+
+def test_the_expected_calibration_error_is_the_weighted_gap_between_confidence_and_accuracy():
+    k = len(GRASP_CLASSES)
+
+    def probs(top, n):
+        p = np.full((n, k), (1.0 - top) / (k - 1))
+        p[:, 0] = top
+        return p
+
+    # 100 crops said with 0.95, of which 95 right: calibrated, ECE 0
+    truth = np.array([0] * 95 + [1] * 5)
+    assert calibration(probs(0.95, 100), truth)["ece"] == pytest.approx(0.0, abs=1e-12)
+    # the same crops said with 0.95 but only 60 right: 0.35 off in the one bin used
+    truth = np.array([0] * 60 + [1] * 40)
+    r = calibration(probs(0.95, 100), truth)
+    assert r["ece"] == pytest.approx(0.35)
+    assert r["bins"] == [{"upper": 1.0, "n": 100, "confidence": pytest.approx(0.95), "accuracy": pytest.approx(0.6)}]
+    # two bins, weighted by their shares: 3/4 at 0.95 all right, 1/4 at 0.5 all wrong
+    p = np.vstack([probs(0.95, 75), probs(0.5, 25)])
+    truth = np.array([0] * 75 + [1] * 25)
+    assert calibration(p, truth)["ece"] == pytest.approx(0.75 * 0.05 + 0.25 * 0.5)
+    assert calibration(np.zeros((0, k)), np.zeros(0, int))["ece"] is None
+    with pytest.raises(ValueError, match="must be"):
+        calibration(np.zeros((3, k)), np.zeros(2, int))

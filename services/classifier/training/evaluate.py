@@ -77,6 +77,35 @@ def plot_confusion(result: dict, path: Path, title: str = "grasp classification,
     plt.close(fig)
 
 
+ECE_BINS = 15
+"""Equal-width confidence bins of the expected calibration error (Guo et al., ICML 2017, use 15)."""
+
+
+def calibration(probs: np.ndarray, truth: np.ndarray, bins: int = ECE_BINS) -> dict:
+    """The expected calibration error of class probabilities ``probs`` (N, classes) against the
+    true class indices: the top probability's bins (equal width over (0, 1]), each bin's
+    |accuracy - mean confidence| weighted by its share of the crops. Why it matters: the
+    executive's gate reads the top probability and the entropy as if they were calibrated (a
+    0.9 that is right 90 % of the time); an ECE of 0.03 means they are, to 3 points. Also the
+    per-bin figures (count, confidence, accuracy) for a reliability diagram."""
+    probs, truth = np.asarray(probs, dtype=np.float64), np.asarray(truth)
+    if probs.ndim != 2 or len(probs) != len(truth):
+        raise ValueError(f"probs {probs.shape} must be (N, classes) for {len(truth)} true labels")
+    if len(truth) == 0:
+        return {"ece": None, "bins": []}
+    conf, right = probs.max(axis=1), probs.argmax(axis=1) == truth
+    which = np.clip(np.ceil(conf * bins).astype(int) - 1, 0, bins - 1)
+    ece, table = 0.0, []
+    for b in range(bins):
+        sel = which == b
+        if not sel.any():
+            continue
+        c, a = float(conf[sel].mean()), float(right[sel].mean())
+        ece += sel.mean() * abs(a - c)
+        table.append({"upper": (b + 1) / bins, "n": int(sel.sum()), "confidence": c, "accuracy": a})
+    return {"ece": float(ece), "bins": table}
+
+
 def predict_clouds(model, points: np.ndarray, R_base_camera: np.ndarray, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
     """Logits and predicted classes of dataset crops (hand-centred camera-frame points)."""
     from handover.services.classifier.features import gravity_aligned, network_inputs
@@ -93,9 +122,12 @@ def evaluate_dataset(model, data_dir: Path) -> dict:
     """Score the model on every crop of a dataset (make it from subjects it never saw)."""
     from handover.world.dataset import load_dataset
 
+    from handover.services.classifier.model import softmax
+
     manifest, arrays = load_dataset(data_dir)
-    _, pred = predict_clouds(model, arrays["points"], arrays["R_base_camera"])
+    logits, pred = predict_clouds(model, arrays["points"], arrays["R_base_camera"])
     result = score(pred, arrays["label"].astype(np.int64))
+    result["calibration"] = calibration(softmax(logits.astype(np.float64)), arrays["label"].astype(np.int64))
     result["source"] = {"data": str(data_dir), "subjects": sorted(int(s) for s in np.unique(arrays["subject"])), "seed": manifest.get("seed")}
     return result
 
@@ -113,7 +145,7 @@ def evaluate_feed(model, feed_path: Path) -> dict:
     from handover.shared.feed import open_feed
 
     core = Classifier(model)
-    preds, truths, steady = [], [], []
+    preds, truths, steady, probs = [], [], [], []
     statuses: dict[str, int] = {}
     last_pos: dict[str, tuple[int, np.ndarray]] = {}
     with open_feed(feed_path) as reader:
@@ -132,10 +164,12 @@ def evaluate_feed(model, feed_path: Path) -> dict:
                 if est is not None and est.status == "ok":
                     preds.append(GRASP_CLASSES.index(est.label))
                     truths.append(GRASP_CLASSES.index(hand.label))
+                    probs.append(est.probabilities)
                     speed = None if prev is None else np.linalg.norm(pos - prev[1]) / max((f.stamp_ns - prev[0]) / 1e9, 1e-6)
                     steady.append(speed is not None and speed < STEADY_SPEED and pos[2] > OVER_TABLE_Z)
     preds, truths, steady = np.asarray(preds, np.int64), np.asarray(truths, np.int64), np.asarray(steady, bool)
     result = score(preds, truths)
+    result["calibration"] = calibration(np.asarray(probs, dtype=np.float64).reshape(len(truths), -1), truths)
     result["source"] = {"feed": str(feed_path)}
     result["hand_status"] = statuses
     result["steady"] = score(preds[steady], truths[steady]) if steady.any() else None
