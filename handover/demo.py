@@ -36,12 +36,13 @@ from rich.table import Table
 from handover.launcher import Launcher, StartupError, await_alive, joining, supervise
 from handover.shared import topics
 from handover.shared.bus import Bus, free_port, wait_for
+from handover.shared.feed.contract import BUNDLED_FEED
 from handover.shared.health import HealthMonitor
 from handover.shared.settings import Settings
 from handover.shared.taxonomy import GRASP_CLASSES
 
-BUNDLED = Path(__file__).resolve().parents[1] / "data" / "hold-pinch-side.mcap"
-"""The recording shipped with the clone (1 s, right hand, pinch-side)."""
+BUNDLED = BUNDLED_FEED
+"""The recording shipped with the project (handover.shared.feed.BUNDLED_FEED)."""
 
 
 def _feed_path(scenario: str | None, feed: Path | None, seed: int, console: Console) -> Path:
@@ -130,6 +131,19 @@ def finalize_rrd(raw: Path, out: Path, application_id: str, recording_id: str) -
     return out
 
 
+def _check_inputs(feed: Path, settings: Settings) -> None:
+    """Fail at once, naming the path, when the recording or the model is missing or broken
+    (FeedError, ModelError), instead of starting six services that wait for what never comes."""
+    from handover.services.classifier.model import DEFAULT_MODEL, GraspModel
+    from handover.shared.feed import FeedError, open_feed
+
+    if not feed.is_file():
+        raise FeedError(feed, None, "no such recording (the bundled one is package data of handover: reinstall it, or give --feed)")
+    with open_feed(feed):
+        pass
+    GraspModel.load(settings.classifier.model or DEFAULT_MODEL)
+
+
 def run_demo(
     settings: Settings, scenario: str | None, feed: Path | None, seed: int, loop: bool, console: Console, stop: threading.Event,
     *, rrd: Path | None = None, telemetry: bool = True, settle_s: float | None = None, start_timeout_s: float = 90.0,
@@ -141,6 +155,7 @@ def run_demo(
     ends to wait for the executive to close its trial (default: its ``hand_gone_s`` + 3 s)."""
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not a line per status poll
     path = _feed_path(scenario, feed, seed, console).resolve()
+    _check_inputs(path, settings)
     rid = f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
     token = settings.panel.token or uuid.uuid4().hex
     port = settings.panel.port if _port_free(settings.panel.port, settings.panel.host) else free_port()

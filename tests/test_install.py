@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ("pyproject.toml", "setup.py", "README.md", "handover", "shared", "services", "world")
+SOURCES = ("pyproject.toml", "setup.py", "README.md", "handover", "shared", "services", "world", "models", "data")
 """What a wheel is built from."""
 SQUATTERS = ("shared", "services", "world")
 """Top-level names a registry package could hold; each fake one fails loudly when imported."""
@@ -98,3 +98,21 @@ def test_handover_help_runs_beside_a_registry_package_called_shared(installed, t
     # the squatter is really there, and would have broken an import by the bare name
     r = _run(installed / "python", "-c", "import shared", cwd=tmp_path, env=env)
     assert r.returncode != 0 and "the registry package 'shared' was imported" in r.stderr
+
+
+def test_the_installed_demo_runs_from_another_folder_on_the_packaged_model_and_recording(installed, tmp_path):
+    from tests.conftest import free_port_block
+
+    from handover.shared.topics import SERVICES
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH" and not k.startswith("HANDOVER_")}
+    env |= {"HANDOVER_CACHE_DIR": str(tmp_path / "cache"), "HANDOVER_PANEL__PORT": str(free_port_block(1)),
+            "HANDOVER_REPLAY__START_DELAY_S": "1.0"}
+    r = _run(installed / "handover", "demo", "--no-telemetry", "--settle", "3", "--cell", "installed",
+             "--base-port", free_port_block(len(SERVICES)), cwd=tmp_path, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    site = Path(_run(installed / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])").stdout.strip())
+    assert f"replaying {site / 'handover' / 'data' / 'hold-pinch-side.mcap'}" in r.stdout, r.stdout[:500]
+    assert "alive: " + ", ".join(sorted(SERVICES)) in r.stdout, r.stdout[-2000:]
+    assert "feed finished" in r.stdout and "right hand: pinch-side" in r.stdout, r.stdout[-2000:]
+    assert "trials (Table I columns, this run)" in r.stdout

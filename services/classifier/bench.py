@@ -24,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_FEED = Path(__file__).resolve().parents[2] / "data" / "hold-pinch-side.mcap"
+from handover.shared.feed.contract import BUNDLED_FEED
+
+DEFAULT_FEED = BUNDLED_FEED
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 

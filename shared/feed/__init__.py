@@ -59,6 +59,7 @@ The public names (``__all__``) are re-exported here: import them from ``handover
 
 from handover.shared.feed.cdr import encode_camera_info, encode_image, encode_markers, encode_tf_static, encode_truth, truth_json
 from handover.shared.feed.contract import (
+    BUNDLED_FEED,
     BASE_FRAME,
     BODY_TOPIC,
     CAMERA_FRAME,
@@ -104,6 +105,7 @@ from handover.shared.feed.reader import (
 from handover.shared.feed.writer import FeedWriter
 
 __all__ = [
+    "BUNDLED_FEED",
     "BASE_FRAME",
     "BODY_TOPIC",
     "CAMERA_FRAME",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import re
+from pathlib import Path
 
 from handover.shared.body import CONFIDENCE_MEDIUM
 
@@ -63,6 +64,12 @@ DEPTH_MODES: dict[tuple[int, int], str] = {
     (1024, 1024): "WFOV_UNBINNED",
 }
 """Azure Kinect depth modes by (width, height): the fallback when a file names none."""
+
+
+BUNDLED_FEED = Path(__file__).resolve().parents[2] / "data" / "hold-pinch-side.mcap"
+"""The recording shipped with the project (1 s, right hand, pinch-side): ``data/`` of the clone,
+or ``handover/data/`` where pip installed the package (setup.py ships the folder as package
+data; both sit two levels above this module)."""
 
 
 class FeedError(ValueError):
