@@ -39,15 +39,14 @@ def input_error_lines(exc: BaseException) -> list[str] | None:
     from pydantic import ValidationError
     from pydantic_settings import SettingsError
 
+    from handover.services.classifier.model import ModelError  # onnxruntime loads only in GraspModel.load
     from handover.shared.feed.contract import FeedError
     from handover.shared.settings import settings_errors
 
     if isinstance(exc, (ValidationError, SettingsError)):
         return settings_errors(exc)
-    if isinstance(exc, FeedError):
+    if isinstance(exc, (FeedError, ModelError)):
         return [str(exc)]
-    if type(exc).__name__ == "ModelError" and type(exc).__module__.endswith("classifier.model"):
-        return [str(exc)]  # by name: importing the classifier's module here would load onnxruntime
     return None
 
 

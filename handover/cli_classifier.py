@@ -156,7 +156,7 @@ def bench(
     from handover.services.classifier import bench as b
     from handover.services.classifier.model import DEFAULT_MODEL
 
-    r = b.run(model or DEFAULT_MODEL, feed or b.DEFAULT_FEED, frames)
+    r = b.run(model or DEFAULT_MODEL, feed or b.BUNDLED_FEED, frames)
     if as_json:
         print(json.dumps(r))
         return

@@ -165,12 +165,11 @@ class Player:
         if self.monitor is not None:  # the services that must hear the first frame join first
             wanted, deadline = set(self.cfg.await_services), time.monotonic() + self.cfg.await_timeout_s
             ctx.state = "waiting for " + ", ".join(sorted(wanted))
-            while not wanted <= self.monitor.alive():
+            while missing := wanted - self.monitor.alive():
                 if stop.wait(0.1):
                     return "stopped"
                 if time.monotonic() > deadline:
-                    log.warning("playing without %s: not alive after %.0f s", sorted(wanted - self.monitor.alive()),
-                                self.cfg.await_timeout_s)
+                    log.warning("playing without %s: not alive after %.0f s", sorted(missing), self.cfg.await_timeout_s)
                     break
         if self.cfg.start_delay_s and stop.wait(self.cfg.start_delay_s):
             return "stopped"

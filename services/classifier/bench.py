@@ -25,8 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from handover.shared.feed.contract import BUNDLED_FEED
-
-DEFAULT_FEED = BUNDLED_FEED
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -169,7 +167,7 @@ def _collect(p: subprocess.Popen) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def run(model: Path, feed: Path = DEFAULT_FEED, frames: int = 300, network_runs: int = 100) -> dict:
+def run(model: Path, feed: Path = BUNDLED_FEED, frames: int = 300, network_runs: int = 100) -> dict:
     single = _collect(_spawn(["frames", str(model), str(feed), str(frames)]))
     t = np.asarray(single["times_ms"])
     t0 = time.perf_counter()

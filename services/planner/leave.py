@@ -75,10 +75,7 @@ def nearest_hand(obstacles: list[Obstacle], p: np.ndarray) -> tuple[np.ndarray, 
 
 def leave_scene(obstacles: list[Obstacle], padding: float) -> Primitives:
     """Every obstacle padded as usual but the hand's and the block, which go in unpadded."""
-    rest = to_primitives([ob for ob in obstacles if not is_person_hand(ob)], padding)
-    hand = to_primitives([ob for ob in obstacles if is_person_hand(ob)], 0.0)
-    return Primitives(rest.spheres + hand.spheres, rest.capsules + hand.capsules, rest.boxes + hand.boxes,
-                      rest.cylinders + hand.cylinders)
+    return to_primitives(obstacles, padding, unpadded=is_person_hand)
 
 
 def leave_line(ik: IKSolver, obstacles: list[Obstacle], padding: float, q_start: np.ndarray,

@@ -338,11 +338,12 @@ def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, s
         checked_before = spheres.checked
 
         class EdgeValidator(ob.MotionValidator):
-            """A whole edge in one sphere-model batch (see the module docstring)."""
+            """A whole edge in one sphere-model batch (see the module docstring). OMPL's Python
+            binding exposes only ``checkMotion(s1, s2)`` (its signature says so), the form
+            RRT-Connect and the path simplifier call; the ``lastValid`` form is not reachable
+            from Python, so there is nothing else to answer."""
 
-            def checkMotion(self, s1, s2, *last_valid):
-                if last_valid:  # the (s1, s2, lastValid) form: RRT-Connect and the simplifier do not call it
-                    raise NotImplementedError("the sphere-model motion validator answers only checkMotion(s1, s2)")
+            def checkMotion(self, s1, s2):
                 return edge_free(np.array(s1[0:7]), np.array(s2[0:7]))
 
         validator = EdgeValidator(si)

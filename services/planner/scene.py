@@ -84,13 +84,15 @@ class GripperCheck:
         return False
 
 
-def to_primitives(obstacles: list[Obstacle], padding: float = 0.0, skip: tuple[str, ...] = ()) -> Primitives:
-    """Message obstacles -> primitive tuples, each grown by ``padding`` (the block never is)."""
+def to_primitives(obstacles: list[Obstacle], padding: float = 0.0, skip: tuple[str, ...] = (),
+                  unpadded=lambda ob: ob.name == BLOCK) -> Primitives:
+    """Message obstacles -> primitive tuples, each grown by ``padding`` but those ``unpadded``
+    says (by default the block, which never is)."""
     out = Primitives([], [], [])
     for i, ob in enumerate(obstacles):
         if ob.name in skip:
             continue
-        pad = 0.0 if ob.name == BLOCK else padding
+        pad = 0.0 if unpadded(ob) else padding
         where = f"obstacle {i} ({ob.name or ob.kind})"
         if isinstance(ob, Sphere):
             out.spheres.append((_finite(ob.center, where), ob.radius + pad))
