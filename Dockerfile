@@ -15,10 +15,18 @@ FROM ${PYTHON_IMAGE}
 # only when asked (TELEMETRY=true; compose: WITH_TELEMETRY=true). Without it no process imports
 # rerun (handover.shared.telemetry imports it only for an enabled sink).
 ARG TELEMETRY=false
+# The Franka driver's franky (and franky-sim) only in the franka image (FRANKA=true; compose's
+# franka profile builds it as handover-franka).
+ARG FRANKA=false
 
+# NUMBA_CACHE_DIR: the planner's compiled sphere kernel (numba) caches its machine code, and the
+# installed package's own folder is on the read-only root; /tmp is the one writable place. It
+# is a tmpfs, so each container start compiles once (a few seconds, during the planner's setup,
+# before it reports alive); processes after that in the same container load the cache.
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1
+    PIP_NO_CACHE_DIR=1 \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 
 WORKDIR /app
 COPY pyproject.toml setup.py README.md ./
@@ -27,11 +35,18 @@ COPY shared ./shared
 COPY services ./services
 COPY models ./models
 COPY data ./data
-RUN case "$TELEMETRY" in \
-      true) pip install ".[telemetry]" ;; \
-      false) pip install . ;; \
+RUN extras=""; \
+    case "$TELEMETRY" in \
+      true) extras="telemetry" ;; \
+      false) ;; \
       *) echo "TELEMETRY must be true or false, not '$TELEMETRY'" >&2; exit 1 ;; \
-    esac
+    esac; \
+    case "${FRANKA:-false}" in \
+      true) extras="${extras:+$extras,}franka" ;; \
+      false) ;; \
+      *) echo "FRANKA must be true or false, not '$FRANKA'" >&2; exit 1 ;; \
+    esac; \
+    pip install ."${extras:+[$extras]}"
 
 # The services run as this user, never as root. Containers run with a read-only root; the one
 # state a service keeps, the panel's trial ledger and token, goes to /var/lib/handover (a

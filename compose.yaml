@@ -22,6 +22,12 @@
 # build argument). Both default to a tag; set them to `name:tag@sha256:<digest>` to pin one image.
 #
 # Telemetry: the image leaves rerun out (about 660 MB); WITH_TELEMETRY=true builds it in.
+#
+# A real Franka arm (docs/franka.md): the `franka` profile runs the Franka driver in robot_sim's
+# place, on the same messages, from its own image (built with franky):
+#   ROBOT_SERVICE=franka FRANKA_HOST=172.16.0.2 docker compose -p handover --profile franka up --scale robot_sim=0
+# (--scale robot_sim=0: two robots must never publish one cell's robot/state; ROBOT_SERVICE: the
+# robot the panel's /readyz waits for). FRANKA_MODEL=fr3 for an FR3 (or franky-sim).
 
 x-build: &build
   context: .
@@ -105,6 +111,7 @@ services:
       - bus-planner:/keys/planner
       - bus-tasker:/keys/tasker
       - bus-robot_sim:/keys/robot_sim
+      - bus-franka:/keys/franka
       - bus-panel:/keys/panel
 
   zenohd:
@@ -149,6 +156,9 @@ services:
 
   planner:
     <<: *handover
+    # numba (the compiled sphere kernel) and its compile at every start, into the /tmp cache:
+    # peak 436 MiB under the demo, against 248 before it
+    mem_limit: 896m
     command: ["python", "-m", "handover.services.planner"]
     environment:
       <<: *handover-env
@@ -175,6 +185,33 @@ services:
     volumes:
       - bus-robot_sim:/run/handover-bus:ro
 
+  # libfranka needs the host's network: the robot streams its state by UDP to the address and
+  # port the client connected from, which Docker's NAT would not forward. So this container
+  # reaches the router through its published port on the host's loopback. Real-time scheduling
+  # (HANDOVER_FRANKA__REALTIME) needs capabilities every container here drops: on a real arm,
+  # run the driver on the real-time host itself for best results (docs/franka.md).
+  franka:
+    <<: *handover
+    profiles: ["franka"]
+    image: handover-franka:latest
+    build:
+      <<: *build
+      args:
+        PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim}
+        TELEMETRY: ${WITH_TELEMETRY:-false}
+        FRANKA: "true"
+    network_mode: host
+    mem_limit: 512m
+    command: ["python", "-m", "handover.services.franka"]
+    environment:
+      <<: *handover-env
+      HANDOVER_BUS__CONNECT: '["tcp/127.0.0.1:${ZENOH_HOST_PORT:-7447}"]'
+      HANDOVER_BUS__USER: franka
+      HANDOVER_FRANKA__HOST: ${FRANKA_HOST:-172.16.0.2}
+      HANDOVER_FRANKA__MODEL: ${FRANKA_MODEL:-panda}
+    volumes:
+      - bus-franka:/run/handover-bus:ro
+
   panel:
     <<: *handover
     mem_limit: 320m
@@ -196,6 +233,7 @@ services:
     environment:
       <<: *handover-env
       HANDOVER_BUS__USER: panel
+      HANDOVER_PANEL__REQUIRED: '["camera_replay", "classifier", "planner", "tasker", "${ROBOT_SERVICE:-robot_sim}"]'
       HANDOVER_PANEL__HOST: 0.0.0.0
       HANDOVER_PANEL__PORT: "8080"
       HANDOVER_CACHE_DIR: /var/lib/handover  # the trial ledger and the token file (runs/)
@@ -212,5 +250,6 @@ volumes:
   bus-planner:
   bus-tasker:
   bus-robot_sim:
+  bus-franka:
   bus-panel:
   panel-data:

@@ -25,6 +25,8 @@ from rich.table import Table
 
 from handover.cli_bench import bench as bench_command
 from handover.cli_classifier import app as classifier_app
+from handover.cli_franka import app as franka_app
+from handover.cli_fuzz import fuzz as fuzz_command
 from handover.cli_output import flags_without_placeholder, lines, stderr, stdout
 from handover.cli_planner import app as planner_app
 from handover.cli_world import app as world_app
@@ -86,9 +88,11 @@ app.add_typer(bus_app, name="bus")
 app.add_typer(classifier_app, name="classifier")
 app.add_typer(world_app, name="world")
 app.add_typer(planner_app, name="planner")
+app.add_typer(franka_app, name="franka")
 panel_app = typer.Typer(help="The operator panel: measure it.", no_args_is_help=True)
 app.add_typer(panel_app, name="panel")
 app.command("bench")(bench_command)
+app.command("fuzz")(fuzz_command)
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]
 PortOpt = Annotated[
@@ -143,7 +147,8 @@ def _configure_logging() -> None:
 def up(
     cell: CellOpt = None,
     base_port: PortOpt = None,
-    only: Annotated[Optional[str], typer.Option(help=f"Comma-separated subset of: {', '.join(SERVICES)}.")] = None,
+    only: Annotated[Optional[str], typer.Option(help=f"Comma-separated subset of: {', '.join(SERVICES)}; franka (a real arm "
+                                                     "or franky-sim, docs/franka.md) in robot_sim's place.")] = None,
 ) -> None:
     """Start every service as its own process on loopback; restart crashed ones; Ctrl-C stops all.
 
@@ -162,9 +167,8 @@ def up(
         raise typer.BadParameter(str(exc), param_hint="--only") from None
     console = stdout()
     console.print(f"[bold]handover up[/]: cell {settings.cell}; endpoints:")
-    for name, ep in launcher.endpoints.items():
-        if name in services:
-            console.print(f"  {name:14s} {ep}")
+    for name in services:
+        console.print(f"  {name:14s} {launcher.endpoint(name)}")
     console.print("`handover status` shows who is alive; Ctrl-C stops everything.")
     launcher.run(stop_on_signals())
 

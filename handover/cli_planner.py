@@ -35,24 +35,31 @@ def bench(
     compare_naive: Annotated[bool, typer.Option(
         "--compare-naive", help="Also run OMPL's RRT-Connect over the exact meshes only, on the same problems in the "
                                 "same run, and print the ratio of medians (naive / fast).")] = False,
+    sphere_kernel: Annotated[Optional[str], typer.Option(
+        "--sphere-kernel", help="The sphere model's checks: numba (compiled; the default where numba imports) or "
+                                "numpy (the reference).")] = None,
 ) -> None:
     """Handover scenes (goals + RRT-Connect to the standoff; targets p50 <= 50 ms, p95 <= 200 ms), or with --mbm
     every MoveIt problem pair (target >= 99 % solved within 1 s)."""
     from handover.services.planner import bench as b
 
+    from handover.services.planner.spheres import KERNELS
+
     if not time_limit > 0:
         raise typer.BadParameter(f"must be a positive number of seconds, got {time_limit}", param_hint="--time-limit")
+    if sphere_kernel is not None and sphere_kernel not in KERNELS:
+        raise typer.BadParameter(f"must be one of {', '.join(KERNELS)}, got {sphere_kernel!r}", param_hint="--sphere-kernel")
     bar, progress = _bar("mbm" if mbm else "handover scenes")
     if mbm is not None:
         if not mbm.is_dir():
             raise typer.BadParameter(f"{mbm}: no such directory", param_hint="--mbm")
         try:
-            result = b.run_mbm(mbm, time_limit, progress=progress, compare_naive=compare_naive)
+            result = b.run_mbm(mbm, time_limit, progress=progress, compare_naive=compare_naive, kernel=sphere_kernel)
         except ValueError as exc:  # no problem pairs under the folder: a usage error, not a traceback
             bar.close()
             raise typer.BadParameter(" ".join(str(exc).split()), param_hint="--mbm") from None
     else:
-        result = b.run_handover(n, seed, progress=progress, compare_naive=compare_naive)
+        result = b.run_handover(n, seed, progress=progress, compare_naive=compare_naive, kernel=sphere_kernel)
     bar.close()
     if compare_naive:
         ratio = result["overall"]["ratio_p50"] if mbm is not None else result["ratio_p50"]

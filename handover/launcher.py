@@ -28,12 +28,12 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import IO, TYPE_CHECKING
 
 from handover.shared import access
 from handover.shared.bus import wait_for
 from handover.shared.settings import Settings
-from handover.shared.topics import CLI, SERVICES
+from handover.shared.topics import ALL_SERVICES, CLI, SERVICES, STANDS_IN_FOR
 
 if TYPE_CHECKING:
     from handover.shared.health import HealthMonitor
@@ -117,14 +117,21 @@ class Launcher:
     """Starts, supervises and stops the service processes of one cell."""
 
     def __init__(
-        self, settings: Settings, services: tuple[str, ...] = SERVICES, python: str = sys.executable, env: dict[str, str] | None = None
+        self, settings: Settings, services: tuple[str, ...] = SERVICES, python: str = sys.executable, env: dict[str, str] | None = None,
+        output: IO | None = None,
     ):
         """``env``: extra variables for every child, on top of this process's environment; a
         whole section (``HANDOVER_TASKER`` as JSON) replaces that section's piecewise variables
-        (``HANDOVER_TASKER__*``), which would otherwise fight it."""
-        unknown = set(services) - set(SERVICES)
+        (``HANDOVER_TASKER__*``), which would otherwise fight it. ``output``: a file for every
+        child's stdout and stderr (default: this process's), for a caller whose own stdout is a
+        result (``handover fuzz --json``: the panel prints a line at start)."""
+        self.output = output
+        unknown = set(services) - set(ALL_SERVICES)
         if unknown:
-            raise ValueError(f"unknown services {sorted(unknown)}; expected some of {', '.join(SERVICES)}")
+            raise ValueError(f"unknown services {sorted(unknown)}; expected some of {', '.join(ALL_SERVICES)}")
+        for stand_in, original in STANDS_IN_FOR.items():
+            if stand_in in services and original in services:
+                raise ValueError(f"{stand_in} stands in for {original}: run one of them, not both")
         self.settings = settings
         self.cfg = settings.launcher
         self.endpoints = endpoints(self.cfg.base_port, SERVICES)
@@ -142,13 +149,18 @@ class Launcher:
                 HANDOVER_CELL=settings.cell,
                 HANDOVER_BUS__MODE="client",
                 HANDOVER_BUS__LISTEN="[]",
-                HANDOVER_BUS__CONNECT=f'["{self.endpoints[name]}"]',
+                HANDOVER_BUS__CONNECT=f'["{self.endpoint(name)}"]',
                 HANDOVER_BUS__MULTICAST_SCOUTING="false",
                 HANDOVER_BUS__USER=name,
                 HANDOVER_BUS__PASSWORD=passwords[name],
                 PYTHONUNBUFFERED="1",
             )
             self.children[name] = Child(name, [python, "-m", f"handover.services.{name}"], env, backoff=self.cfg.backoff_initial_s)
+
+    def endpoint(self, name: str) -> str:
+        """The router endpoint ``name`` joins: its own, or that of the service it stands in for
+        (franka takes robot_sim's port, so the router listens on the same ports either way)."""
+        return self.endpoints[STANDS_IN_FOR.get(name, name)]
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -165,10 +177,11 @@ class Launcher:
             self._spawn(child)
 
     def _spawn(self, child: Child) -> None:
-        child.proc = subprocess.Popen(child.argv, env=child.env, preexec_fn=_die_with_parent, start_new_session=True)
+        child.proc = subprocess.Popen(child.argv, env=child.env, preexec_fn=_die_with_parent, start_new_session=True,
+                                      stdout=self.output, stderr=self.output)
         child.started_at = time.monotonic()
         child.restart_at = None
-        log.info("started %s (pid %d) on %s", child.name, child.proc.pid, self.endpoints[child.name])
+        log.info("started %s (pid %d) on %s", child.name, child.proc.pid, self.endpoint(child.name))
 
     def poll(self) -> None:
         """Notice exits and restart children whose back-off has passed. Call it often."""

@@ -43,8 +43,8 @@ from handover.shared.settings import BusSettings, Settings
 
 log = logging.getLogger("handover.access")
 
-USERS: tuple[str, ...] = (*topics.SERVICES, topics.CLI)
-"""Every bus user: one per service, and the command line."""
+USERS: tuple[str, ...] = (*topics.ALL_SERVICES, topics.CLI)
+"""Every bus user: one per service (franka too, which stands in for robot_sim), and the command line."""
 
 _READ = ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query")
 """What every authenticated user may ask of its cell (listening is not steering)."""
@@ -70,7 +70,7 @@ def grants(cell: str) -> dict[str, dict[str, list[str]]]:
 
     for t in topics.TOPICS:
         if t.per_service:
-            for s in topics.SERVICES:
+            for s in topics.ALL_SERVICES:
                 grant(s, "put", t.key(cell, s))
         elif t.reply is not None:
             for s in t.publishers:
@@ -81,7 +81,7 @@ def grants(cell: str) -> dict[str, dict[str, list[str]]]:
         else:
             for s in t.publishers:
                 grant(s, "put", t.key(cell))
-    for s in topics.SERVICES:
+    for s in topics.ALL_SERVICES:
         grant(s, "liveliness_token", topics.alive_key(cell, s))
     return {u: {k: sorted(v) for k, v in kinds.items()} for u, kinds in out.items()}
 

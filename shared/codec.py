@@ -115,7 +115,7 @@ def _array_from_json(value: dict) -> np.ndarray:
         dtype = np.dtype(value["dtype"])
         shape = tuple(value["shape"])
         raw = base64.b64decode(value["data"], validate=True)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, SyntaxError) as exc:  # SyntaxError: numpy parses ",f4" with ast
         raise ValueError(f"array object needs dtype, shape and base64 data ({exc})") from exc
     if len(shape) > MAX_NDIM or not all(_is_size(s) for s in shape):
         raise ValueError(f"shape {_short(list(shape))} is not at most {MAX_NDIM} non-negative integers")
@@ -318,7 +318,7 @@ def _array(i: int, spec: Any, buf: memoryview, data_start: int, kind: str) -> np
                           "non-negative integer dimensions, and integer offset and size", "array_spec")
     try:
         dtype = np.dtype(dtype_str)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, SyntaxError) as exc:  # numpy parses ",f4" with ast: SyntaxError
         raise DecodeError(kind, None, f"array {i} has a malformed dtype {_short(dtype_str)} ({exc})", "array_spec") from None
     if dtype.kind not in _ALLOWED_KINDS:
         raise DecodeError(kind, None, f"array {i} has non-numeric dtype {dtype.str}", "array_spec")

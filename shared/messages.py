@@ -392,6 +392,9 @@ class RobotState(Message):
         default=None, description="simulation only: the taken block's centre, panda_link0 (null: none taken or a real arm)"
     )
     object_attached: bool = Field(default=False, description="simulation only: the block moves with the gripper")
+    error: str = Field(
+        default="", description="the robot's own last error in its words (a Franka reflex, a lost connection; empty: none)"
+    )
 
 
 RobotCommandKind = Literal["trajectory", "gripper", "stop"]
@@ -405,6 +408,11 @@ class RobotCommand(Message):
     trajectory: Trajectory | None = None
     gripper_width: float | None = Field(default=None, ge=0, le=0.08)
     gripper_speed: float = Field(default=0.1, gt=0, le=0.2, description="m/s")
+    gripper_force: float | None = Field(
+        default=None, gt=0, le=140,
+        description="N: closing grasps with this force (a real gripper holds what it closed on; the Franka driver clips it to "
+        "70 N, the hand's continuous force); null: the driver's default grasp force. robot_sim ignores it",
+    )
     estop: bool = False
     reset: bool = Field(default=False, description="with kind stop: clear a latched estop")
 

@@ -73,9 +73,58 @@ GRIPPER_WIDTH_MAX = 0.08
 Q_HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
 """Franka's ready pose (the SRDF's `default` state): hand above the table, pointing down."""
 
-for _limit in (Q_MIN, Q_MAX, V_MAX, A_MAX, Q_HOME):
+J_MAX = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0])
+"""Joint jerk limits (rad/s^3), the Panda's datasheet (libfranka's and franky's defaults too)."""
+GRIPPER_SPEED_MAX = 0.1
+"""Fastest the Franka Hand opens or closes (m/s, the ``speed`` of libfranka's gripper move and
+grasp); franky-sim caps each finger at half of it."""
+GRIPPER_FORCE_MAX = 70.0
+"""Continuous grasping force of the Franka Hand (N; 140 N only briefly)."""
+
+# The Franka Research 3 (FR3), datasheet "Robot and interface specifications": what a
+# deployment with an FR3 (franky-sim simulates one) checks its trajectories against. Its
+# position range is narrower than the Panda's on joints 1, 4, 5 and 7 and shifted on 6; it is
+# faster but accelerates at most 10 rad/s^2 on every joint.
+FR3_Q_MIN = np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159])
+FR3_Q_MAX = np.array([2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159])
+FR3_V_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
+FR3_A_MAX = np.full(7, 10.0)
+FR3_J_MAX = np.full(7, 5000.0)
+
+for _limit in (Q_MIN, Q_MAX, V_MAX, A_MAX, J_MAX, Q_HOME, FR3_Q_MIN, FR3_Q_MAX, FR3_V_MAX, FR3_A_MAX, FR3_J_MAX):
     _limit.setflags(write=False)  # one source of truth: nobody edits it in place
 del _limit
+
+
+@dataclass(frozen=True)
+class Limits:
+    """One arm's joint limits, for code that serves either model (the Franka driver's checks).
+
+    ``label`` names them in a refusal (empty for the Panda's own, so robot_sim's reasons read as
+    they always did)."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    v_max: np.ndarray
+    a_max: np.ndarray
+    j_max: np.ndarray
+    label: str = ""
+
+    def scaled(self, factor: float, caps: Limits | None = None, label: str = "") -> Limits:
+        """Velocity, acceleration and jerk at ``factor`` of these (within ``caps`` first, the
+        most the controller will command); positions unchanged. Franky's dynamics factor scales
+        its motion generators this way."""
+        if not 0 < factor <= 1:
+            raise ValueError(f"a dynamics factor is in (0, 1], got {factor}")
+        c = caps or self
+        return Limits(self.q_min, self.q_max, np.minimum(self.v_max, c.v_max) * factor, np.minimum(self.a_max, c.a_max) * factor,
+                      np.minimum(self.j_max, c.j_max) * factor, label)
+
+
+PANDA_LIMITS = Limits(Q_MIN, Q_MAX, V_MAX, A_MAX, J_MAX)
+FR3_LIMITS = Limits(FR3_Q_MIN, FR3_Q_MAX, FR3_V_MAX, FR3_A_MAX, FR3_J_MAX, "fr3")
+ROBOT_LIMITS = {"panda": PANDA_LIMITS, "fr3": FR3_LIMITS}
+"""The models a Franka driver may be set to (``franka.model``), by name."""
 
 TCP_FRAME = "panda_hand_tcp"
 FLANGE_FRAME = "panda_link8"

@@ -111,8 +111,8 @@ def configure_logging(level: str, name: str) -> None:
 
 def run_service(name: str, settings: Settings, setup: Setup | None = None) -> int:
     """Run service ``name`` until SIGTERM/SIGINT; returns the process exit code."""
-    if name not in topics.SERVICES:
-        raise ValueError(f"unknown service {name!r}; expected one of {', '.join(topics.SERVICES)}")
+    if name not in topics.ALL_SERVICES:
+        raise ValueError(f"unknown service {name!r}; expected one of {', '.join(topics.ALL_SERVICES)}")
     configure_logging(settings.log_level, name)
     one_blas_thread()  # six services share the cores: see handover.shared.cpu
     stop = stop_on_signals()

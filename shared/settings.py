@@ -142,7 +142,7 @@ class ClassifierSettings(Section):
     smoothing: float = Field(default=0.5, gt=0, le=1, description="weight of the newest hand position in the low-pass filter")
     reset_distance_m: float = Field(default=0.10, gt=0, description="a jump larger than this restarts the filter")
     max_body_skew_s: float = Field(default=0.05, gt=0, description="largest depth-to-body stamp difference that still pairs them")
-    seed: int = Field(default=0, description="seed of the crop's point resampling")
+    seed: int = Field(default=0, description="seed of the crop's point resampling; each frame draws from it and its own stamp")
     measure_block: bool = Field(
         default=True, description="fit the held block's box to the crop's points (services/classifier/block.py); off: no object_pose")
 
@@ -192,7 +192,8 @@ class PlannerSettings(Section):
     simplify_s: float = Field(default=0.05, ge=0, le=1, description="path simplification time per plan")
     sample_dt_s: float = Field(default=0.01, gt=0, le=0.1, description="trajectory sample period")
     queue_depth: int = Field(default=4, ge=1, le=64, description="requests waiting for the planning thread")
-    seed: int = Field(default=0, description="random seed of IK restarts and of the sampling planner")
+    seed: int = Field(default=0, description="random seed of IK restarts (each request draws from it, its id and its stamp) and "
+                      "of the sampling planner (OMPL's generator, seeded once per process)")
 
 
 class TaskerSettings(Section):
@@ -305,6 +306,70 @@ class RobotSimSettings(Section):
     )
 
 
+class FrankaSettings(Section):
+    """franka: the driver of a real Franka arm (or franky-sim) behind robot_sim's messages (see
+    services/franka and docs/franka.md)."""
+
+    host: str = Field(
+        default="127.0.0.1", min_length=1, max_length=253, pattern=r"^[A-Za-z0-9.:_-]+$",
+        description="the robot's FCI address (the control box's IP; franky-sim prints the one it binds)",
+    )
+    model: Literal["panda", "fr3"] = Field(
+        default="panda",
+        description="whose limits trajectories are checked against (handover.shared.panda): the Panda, the paper's arm, or the "
+        "FR3 (franky-sim simulates an FR3); franky's own caps apply on top",
+    )
+    dynamics_factor: float = Field(
+        default=1.0, gt=0, le=1,
+        description="franky's relative dynamics factor: its velocity, acceleration and jerk limits scale by it, and so do the "
+        "limits a trajectory is checked against (a plan faster than the arm may go is refused, not run late)",
+    )
+    realtime: bool = Field(
+        default=False,
+        description="make libfranka enforce real-time scheduling (a PREEMPT_RT kernel and rtprio for the user; a real arm "
+        "wants it, franky-sim and containers do without)",
+    )
+    rate_hz: float = Field(default=100.0, ge=100, le=1000, description="control and RobotState rate")
+    start_tolerance_rad: float = Field(default=0.01, gt=0, le=0.5, description="a trajectory must start this close to the robot")
+    limit_slack: float = Field(default=0.02, ge=0, le=0.5, description="fraction over V_MAX / A_MAX still accepted (sampling)")
+    still_rad_s: float = Field(
+        default=0.01, gt=0, le=0.5,
+        description="measured joint speeds below this count as standing still: a trajectory starts only then, a stop ends then. "
+        "franky-sim wants 0.15: its FR3's wrist hums at about 0.08-0.09 rad/s (1.5 mrad) while it holds a pose after a motion",
+    )
+    track_gain: float = Field(default=10.0, gt=0, le=100, description="1/s: velocity added per radian the arm lags the plan")
+    track_lead_s: float = Field(
+        default=0.02, ge=0, le=0.1,
+        description="the plan's velocity is taken this far ahead: what franky's velocity interface and the arm take to follow a "
+        "command (on franky-sim the tracking RMS fell from 0.012 to 0.009 rad going from 0.01 to 0.02 s; a gain of 20 doubled it)"
+    )
+    hold_s: float = Field(
+        default=0.05, gt=0, le=1,
+        description="each velocity command holds this long, then franky brings the arm to rest: a driver that stalls stops the arm",
+    )
+    settle_tolerance_rad: float = Field(
+        default=0.005, gt=0, le=0.1,
+        description="a trajectory is done when the arm stands within this of its last sample (the executive's joint_tolerance_rad "
+        "is 0.02)",
+    )
+    settle_timeout_s: float = Field(default=2.0, gt=0, le=30, description="the arm not settled this long after the plan's end: an error")
+    grasp_force_n: float = Field(default=20.0, gt=0, le=70, description="closing grasps with this force unless the command gives one")
+    grasp_epsilon_m: float = Field(
+        default=0.005, ge=0, le=0.08,
+        description="a grasp holds when the fingers stopped no more than this inside the commanded width (or anywhere wider, up to "
+        "where they started): libfranka's epsilon_inner",
+    )
+    gripper_timeout_s: float = Field(
+        default=5.0, gt=0, le=60, description="a gripper command not answered this long: its connection is cut and made anew"
+    )
+    stall_s: float = Field(default=0.5, gt=0, le=10, description="no new robot state for this long: the connection is lost")
+    reconnect_s: float = Field(default=1.0, gt=0, le=60, description="between attempts to reach a robot that is not there")
+    watchdog_s: float = Field(
+        default=1.0, ge=0, le=10,
+        description="a running trajectory is stopped when the executive has said nothing for this long (robot_sim.watchdog_s); 0: never",
+    )
+
+
 class Settings(BaseSettings):
     """Every setting of every handover process."""
 
@@ -326,6 +391,7 @@ class Settings(BaseSettings):
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     tasker: TaskerSettings = Field(default_factory=TaskerSettings)
     robot_sim: RobotSimSettings = Field(default_factory=RobotSimSettings)
+    franka: FrankaSettings = Field(default_factory=FrankaSettings)
 
     def cache_root(self) -> Path:
         """Where generated and kept files go: ``cache_dir`` when set, else

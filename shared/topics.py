@@ -19,6 +19,11 @@ ROOT = "handover"
 
 SERVICES: tuple[str, ...] = ("camera_replay", "classifier", "planner", "tasker", "robot_sim", "panel")
 """The six processes of the system, in start order (``python -m handover.services.<name>``)."""
+STANDS_IN_FOR: dict[str, str] = {"franka": "robot_sim"}
+"""Processes that take one of SERVICES' place in some deployments, never beside it: franka drives
+a real Franka arm (or franky-sim) on robot_sim's messages. Nothing starts them unless asked."""
+ALL_SERVICES: tuple[str, ...] = (*SERVICES, *STANDS_IN_FOR)
+"""Every process that may join a cell: each has a bus user, a heartbeat and a liveliness token."""
 
 CLI = "cli"
 """The bus user of the command line (``handover status``, ``demo``, ``run``, its control): not a service,
@@ -57,7 +62,8 @@ TRUTH = Topic("truth", m.Truth, publishers=("camera_replay",))
 GRASP = Topic("grasp", m.GraspEstimate, publishers=("classifier",))
 PLAN = Topic("planner/plan", m.PlanRequest, reply=m.PlanResult, publishers=("planner",), askers=("tasker", CLI))
 """A queryable: PlanRequest in, PlanResult back."""
-ROBOT_STATE = Topic("robot/state", m.RobotState, publishers=("robot_sim",))
+ROBOT_STATE = Topic("robot/state", m.RobotState, publishers=("robot_sim", "franka"))
+"""The arm's state: from robot_sim, or from franka in its place."""
 ROBOT_COMMAND = Topic("robot/command", m.RobotCommand, publishers=("tasker", "panel", CLI))
 """Moves the arm: only the executive, the operator's panel and the CLI's control."""
 TASKER_STATE = Topic("tasker/state", m.TaskerState, publishers=("tasker",))

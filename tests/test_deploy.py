@@ -18,7 +18,7 @@ import pytest
 import yaml
 
 from handover.shared.settings import Settings, setting_paths
-from handover.shared.topics import SERVICES
+from handover.shared.topics import ALL_SERVICES, SERVICES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,7 +38,7 @@ NOT_SERVICES = ("zenohd", "bus-keys")
 
 def test_router_and_one_container_per_service(compose):
     services = compose["services"]
-    assert set(services) == {*NOT_SERVICES, *SERVICES}
+    assert set(services) == {*NOT_SERVICES, *ALL_SERVICES}  # franka too, in its profile
     assert services["zenohd"]["image"].startswith("eclipse/zenoh:")
     assert "tcp/0.0.0.0:7447" in services["zenohd"]["command"]
     for name in SERVICES:
@@ -71,8 +71,8 @@ def test_the_router_requires_credentials_and_each_service_has_only_its_own(compo
     assert router["depends_on"]["bus-keys"]["condition"] == "service_completed_successfully"
     keys = services["bus-keys"]
     assert keys["command"][:3] == ["python", "-m", "handover.shared.access"]
-    assert _mounts(keys) == {"/keys/router": "bus-router", **{f"/keys/{s}": f"bus-{s}" for s in SERVICES}}
-    for name in SERVICES:
+    assert _mounts(keys) == {"/keys/router": "bus-router", **{f"/keys/{s}": f"bus-{s}" for s in ALL_SERVICES}}
+    for name in ALL_SERVICES:
         svc = services[name]
         env = svc["environment"]
         assert env["HANDOVER_BUS__USER"] == name and env["HANDOVER_BUS__MODE"] == "client"
@@ -81,7 +81,7 @@ def test_the_router_requires_credentials_and_each_service_has_only_its_own(compo
         assert env["HANDOVER_BUS__PASSWORD_FILE"] == "/run/handover-bus/password"
         assert "HANDOVER_BUS__PASSWORD" not in env  # never a password in the compose file
         assert svc["depends_on"]["bus-keys"]["condition"] == "service_completed_successfully"
-    assert set(compose["volumes"]) == {"bus-router", *(f"bus-{s}" for s in SERVICES), "panel-data"}
+    assert set(compose["volumes"]) == {"bus-router", *(f"bus-{s}" for s in ALL_SERVICES), "panel-data"}
 
 
 def test_the_key_job_writes_a_router_config_that_admits_each_service(compose, tmp_path, monkeypatch):
@@ -183,7 +183,9 @@ def test_every_environment_variable_is_a_real_setting(compose, monkeypatch):
         s = Settings()  # the values themselves validate (the mounted password file exists in the container only)
         monkeypatch.undo()
         assert s.bus.user == name
-        assert s.bus.connect == ["tcp/zenohd:7447"] and s.bus.multicast_scouting is False
+        # franka is on the host's network (libfranka's UDP): it reaches the router's published port
+        router = ["tcp/127.0.0.1:7447"] if name == "franka" else ["tcp/zenohd:7447"]
+        assert s.bus.connect == router and s.bus.multicast_scouting is False
 
 
 def _instructions() -> list[str]:
@@ -336,9 +338,11 @@ def test_every_base_image_is_pinned_by_digest_or_through_a_variable_that_takes_o
         assert cfg["services"][name]["build"]["args"]["PYTHON_IMAGE"] == "python:3.11-slim" + pinned
 
 
-MEASURED_PEAK_MIB = {"camera_replay": 104, "classifier": 185, "planner": 248, "tasker": 214, "robot_sim": 144, "panel": 119}
+MEASURED_PEAK_MIB = {"camera_replay": 104, "classifier": 185, "planner": 436, "tasker": 214, "robot_sim": 144, "panel": 119}
 """Peak RSS of each service under ``handover demo --no-telemetry --loop`` (45 s, the bundled
-recording at 30 fps, 2 cores; psutil sampling every 0.2 s), when the limits were set."""
+recording at 30 fps, 2 cores; psutil sampling every 0.2 s), when the limits were set. The
+planner's with its numba sphere kernel compiled at start into an empty cache, as a container
+does (372 MiB with the cache already filled; 248 before numba)."""
 
 
 def _bytes(size: str | int) -> int:
@@ -543,3 +547,39 @@ def test_the_services_run_without_rerun_installed(tmp_path):
     base = {k: v for k, v in os.environ.items() if not k.startswith("HANDOVER_")}
     out = subprocess.run([sys.executable, "-c", code], env=base, cwd=tmp_path, check=False, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_the_franka_profile_runs_the_driver_in_robot_sims_place_with_its_host(compose, tmp_path):
+    """``docker compose --profile franka up --scale robot_sim=0``: the Franka driver from its own
+    image (franky in it), on the host's network, at FRANKA_HOST; plain ``up`` still runs robot_sim."""
+    franka, robot_sim = compose["services"]["franka"], compose["services"]["robot_sim"]
+    assert franka["profiles"] == ["franka"] and "profiles" not in robot_sim
+    assert franka["image"] == "handover-franka:latest" != robot_sim["image"]  # never the shared image with franky in it
+    assert franka["build"]["args"]["FRANKA"] == "true" and "FRANKA" not in robot_sim["build"]["args"]
+    assert franka["network_mode"] == "host" and franka["command"] == ["python", "-m", "handover.services.franka"]
+    env = franka["environment"]
+    assert env["HANDOVER_FRANKA__HOST"] == "172.16.0.2"  # the usual address of Franka's control interface
+    assert env["HANDOVER_FRANKA__MODEL"] == "panda" and env["HANDOVER_BUS__CONNECT"] == '["tcp/127.0.0.1:7447"]'
+    required = compose["services"]["panel"]["environment"]["HANDOVER_PANEL__REQUIRED"]
+    assert yaml.safe_load(required) == Settings().panel.required  # the panel's default: robot_sim
+    cfg = _config(FRANKA_HOST="10.0.0.7", FRANKA_MODEL="fr3", ROBOT_SERVICE="franka", ZENOH_HOST_PORT="17447")
+    env = cfg["services"]["franka"]["environment"]
+    assert env["HANDOVER_FRANKA__HOST"] == "10.0.0.7" and env["HANDOVER_FRANKA__MODEL"] == "fr3"
+    assert env["HANDOVER_BUS__CONNECT"] == '["tcp/127.0.0.1:17447"]'
+    assert yaml.safe_load(cfg["services"]["panel"]["environment"]["HANDOVER_PANEL__REQUIRED"])[-1] == "franka"
+    # the image's install step, as the build runs it: franky only when asked
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "pip").write_text('#!/bin/sh\necho "$@" >> "$PIP_LOG"\n')
+    (bin_ / "pip").chmod(0o755)
+    step = next(ln for ln in _instructions() if ln.startswith("RUN") and "pip install" in ln).removeprefix("RUN ")
+    assert _arg_defaults()["FRANKA"] == "false"
+    for tel, fr, args in (("false", "true", "install .[franka]"), ("true", "true", "install .[telemetry,franka]"),
+                          ("false", "false", "install .")):
+        log = tmp_path / f"pip-{tel}-{fr}.log"
+        out = subprocess.run(["sh", "-c", step], env={"PATH": f"{bin_}:/usr/bin:/bin", "TELEMETRY": tel, "FRANKA": fr, "PIP_LOG": str(log)},
+                             check=False, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and log.read_text().split("\n")[0] == args, (tel, fr, out.stderr)
+    bad = subprocess.run(["sh", "-c", step], env={"PATH": f"{bin_}:/usr/bin:/bin", "TELEMETRY": "false", "FRANKA": "yes",
+                                                  "PIP_LOG": str(tmp_path / "y")}, check=False, capture_output=True, text=True, timeout=30)
+    assert bad.returncode != 0 and "FRANKA must be true or false" in bad.stderr

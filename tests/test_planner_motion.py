@@ -218,3 +218,31 @@ def test_fingers_over_the_free_side_advise_turning_the_hand():
     cover = MBox(name="hand_right", pose=matrix_pose(T), size=(0.16, 0.16, 0.05))
     out = p.plan(req.model_copy(update={"obstacles": [*req.obstacles, cover]}))
     assert not out.ok and out.advice is not None and out.advice.startswith("turn your hand"), out.advice
+
+
+def test_the_approach_line_check_answers_as_a_scan_from_the_start_does():
+    """approach._segment_on_line tries the middle points first; the answer must be the one a
+    plain scan of every check point gives, on segments that stay on the line and ones that bow."""
+    from handover.services.planner import approach as ap
+    from handover.services.planner.ik import IKSolver
+
+    ik = IKSolver()
+    rng = np.random.default_rng(4)
+    verdicts = []
+    for _ in range(12):
+        q0 = Q_HOME + rng.uniform(-0.3, 0.3, 7)
+        T0 = tcp_pose(q0)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        T1 = T0.copy()
+        T1[:3, 3] += 0.02 * axis  # one short step, as the reduction's shortest segments are
+        r = ik.solve(T1, [q0], n_random=0)
+        if not r.ok:
+            continue
+        for qb in (r.q, r.q + rng.normal(0, 0.05, 7)):  # the IK end on the line, and one pushed off it
+            args = (q0, qb, T1, T0[:3, 3], axis, 0.02, math.radians(10.0))
+            n = max(1, math.ceil(ap.sweep_bound(q0, qb) / ap.CHECK_STEP))
+            scan = all(ap._tcp_ok(q0 + (k / n) * (qb - q0), *args[2:]) for k in range(1, n + 1))
+            assert ap._segment_on_line(*args) == scan
+            verdicts.append(scan)
+    assert True in verdicts and False in verdicts

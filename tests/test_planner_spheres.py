@@ -9,7 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from handover.services.planner import rrt, spheres
+from handover.services.planner import rrt, sphere_kernel, spheres
 from handover.services.planner.handover_scenes import handover_request
 from handover.services.planner.scene import to_primitives
 from handover.shared.panda import GRIPPER_WIDTH_MAX, Q_HOME, Q_MAX, Q_MIN, CollisionScene, load_panda
@@ -201,9 +201,9 @@ def test_fast_plans_pass_the_exact_judge():
 
 
 def test_a_path_the_judge_refuses_falls_back_to_the_exact_search(monkeypatch):
-    """Break the cover on purpose (the sphere batch calls every edge free, no exact probes): the
-    fast search returns a path through the wall, the judge refuses it, the refusal is counted
-    and the exact search's path is what comes back."""
+    """Break the cover on purpose (the sphere batch, numpy's or the compiled kernel's, calls
+    every edge free, no exact probes): the fast search returns a path through the wall, the
+    judge refuses it, the refusal is counted and the exact search's path is what comes back."""
     wall = np.eye(4)
     wall[:3, 3] = [0.45, 0.0, 0.45]
     scene = CollisionScene(boxes=[(wall, (0.3, 0.04, 0.5))])
@@ -212,6 +212,7 @@ def test_a_path_the_judge_refuses_falls_back_to_the_exact_search(monkeypatch):
     assert not rrt.segment_free(scene, qa, qb)
     monkeypatch.setattr(rrt, "PROBES", 1)
     monkeypatch.setattr(spheres.SphereScene, "edge_collides", lambda self, a, b, n: np.zeros(0, dtype=int))
+    monkeypatch.setattr(sphere_kernel.Kernel, "touches", lambda self, *args, **kwargs: 0)
     before = rrt.STATS.judge_refused
     res = rrt.plan(scene, qa, qb, 3.0, fast=True)
     assert rrt.STATS.judge_refused == before + 1

@@ -10,16 +10,18 @@ import pytest
 from handover.shared import topics
 from handover.shared.bus import Bus, wait_for
 from handover.shared.settings import setting_paths
-from handover.shared.topics import SERVICES
+from handover.frankysim import free_host
 from tests.conftest import free_port, loopback_settings, start_service
 
 
 
 
-@pytest.mark.parametrize("name", SERVICES)
+@pytest.mark.parametrize("name", topics.ALL_SERVICES)
 def test_service_is_alive_beats_and_stops_on_sigterm(name, cell):
     port = free_port()
-    proc = start_service(name, cell, port, capture=True, HANDOVER_HEARTBEAT_S="0.2")
+    # franka with no robot where it looks (a loopback address nobody serves): it still runs, and says so
+    robot = {"HANDOVER_FRANKA__HOST": free_host()} if name == "franka" else {}
+    proc = start_service(name, cell, port, capture=True, HANDOVER_HEARTBEAT_S="0.2", **robot)
     bus = Bus(loopback_settings(connect=[port], cell=cell), "test")
     try:
         beats = []
@@ -29,6 +31,9 @@ def test_service_is_alive_beats_and_stops_on_sigterm(name, cell):
         first = beats[-1]
         assert first.service == name and first.pid == proc.pid and first.uptime_s > 0
         assert beats[-1].uptime_s > beats[0].uptime_s and beats[-1].decode_errors == {}
+        if name == "franka":
+            assert beats[-1].state == "disconnected" and beats[-1].detail["connected"] == 0
+            assert beats[-1].detail["connection"].startswith("unreachable: ")  # no robot there (or no franky installed)
         assert proc.poll() is None
     finally:
         bus.close()

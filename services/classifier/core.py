@@ -28,6 +28,7 @@ from handover.shared.body import HAND_JOINTS, wrist_frame
 from handover.shared.geometry import matrix_pose, pose_matrix
 from handover.shared.handcrop import crop_hand
 from handover.shared.messages import BodyFrame, CameraInfo, DepthFrame, GraspEstimate
+from handover.shared.seeding import derived_rng
 from handover.shared.settings import ClassifierSettings
 from handover.shared.taxonomy import (
     CANONICAL_FRAMES,
@@ -63,10 +64,8 @@ class Classifier:
     model: GraspModel
     settings: ClassifierSettings = field(default_factory=ClassifierSettings)
     _filters: dict[tuple[int, str], _Filter] = field(default_factory=dict)
-    _rng: np.random.Generator | None = None
 
     def __post_init__(self) -> None:
-        self._rng = np.random.default_rng(self.settings.seed)
         self.radius = float(self.model.card["crop_radius_m"])
         self.n_points = int(self.model.card["n_points"])
 
@@ -80,6 +79,7 @@ class Classifier:
         if body is None or not body.bodies:
             return [GraspEstimate(**base, side=s, status="no_hand", reason="the body tracker sees no body") for s in SIDES]
 
+        rng = derived_rng(self.settings.seed, depth.stamp_ns)  # this frame's draws, whatever came before
         out: list[GraspEstimate | None] = []
         pending: list[tuple[int, dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         # (slot in out, fields, cloud, T_base_wrist, crop points in the camera frame, T_cam_wrist)
@@ -92,7 +92,7 @@ class Classifier:
                     out.append(GraspEstimate(**fields, status="low_confidence", reason=f"tracker confidence {conf} < {self.settings.min_confidence}"))
                     continue
                 hand_cam = b.positions[hand_j].astype(np.float64)
-                crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, self.radius, self.n_points, self._rng)
+                crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, self.radius, self.n_points, rng)
                 if not crop.ok:
                     out.append(GraspEstimate(**fields, status=crop.status, reason=crop.reason, n_points=crop.n_valid))
                     continue

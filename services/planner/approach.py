@@ -20,7 +20,7 @@ import numpy as np
 
 from handover.services.planner.geometry import rotation_angle
 from handover.services.planner.ik import IKSolver
-from handover.services.planner.rrt import segment_free, sweep_bound
+from handover.services.planner.rrt import _bisection_order, segment_free, sweep_bound
 from handover.shared.panda import GRIPPER_WIDTH_MAX, CollisionScene, tcp_pose
 
 LINE_TOL = 0.002
@@ -67,8 +67,13 @@ def _tcp_ok(q, T_grasp, start, axis, length, cone) -> bool:
 
 
 def _segment_on_line(qa, qb, T_grasp, start, axis, length, cone) -> bool:
+    """Every check point of the joint segment qa -> qb keeps the TCP on the line, in the cone.
+    The middle points first (bisection order), then qb: a segment that leaves the line bows out
+    most near its middle, and the reduction below tries many segments that do, so they fail at
+    the first or second point instead of after a scan from qa (the same answer, fewer forward
+    kinematics)."""
     n = max(1, math.ceil(sweep_bound(qa, qb) / CHECK_STEP))
-    return all(_tcp_ok(qa + (k / n) * (qb - qa), T_grasp, start, axis, length, cone) for k in range(1, n + 1))
+    return all(_tcp_ok(qa + (k / n) * (qb - qa), T_grasp, start, axis, length, cone) for k in (*_bisection_order(n), n))
 
 
 def straight_approach(ik: IKSolver, scene: CollisionScene, q_standoff: np.ndarray, T_standoff: np.ndarray,

@@ -23,11 +23,14 @@ progress bar and return one JSON-able dict. Times are wall-clock on one thread.
   sphere model's states per second on the same states in batches of 64.
 
 Both benches plan with the sphere model on (rrt.use_fast(True), ``"fast_model": true`` in the
-result), whatever rrt.FAST_DEFAULT says, so that they measure it. Collision checks per second
+result), whatever rrt.FAST_DEFAULT says, so that they measure it, with the sphere kernel
+``kernel`` names (``--sphere-kernel``: numba, the default where it imports, or numpy, the
+reference; ``"sphere_kernel"`` in the result says which ran). Collision checks per second
 (issue 20), per set: the states the searches checked (sphere-model
 states and exact ones, rrt.JointPlan.checks) over the time those searches took, straight-line
 solutions left out (they search nothing). ``compare_naive`` runs every problem a second time,
-in the same run, with the sphere model off (rrt.use_fast(False): OMPL's RRT-Connect over the
+in the same run (which of the two goes first alternates from problem to problem: the first plan
+on a new scene pays its first-use costs), with the sphere model off (rrt.use_fast(False): OMPL's RRT-Connect over the
 exact meshes, the straight segment tried first as in the fast run), and reports its figures under
 ``naive`` and ``ratio_p50``: the naive median over the fast median, both over the problems both
 solved (a ratio above 1 means the fast planner is faster).
@@ -43,13 +46,13 @@ from pathlib import Path
 
 import numpy as np
 
-from handover.services.planner import moveit
+from handover.services.planner import moveit, spheres
 from handover.services.planner.core import Planner
 from handover.services.planner.handover_scenes import handover_request
 from handover.services.planner import rrt
 from handover.services.planner.rrt import DEFAULT_RESOLUTION_M, plan
 from handover.services.planner.scene import to_primitives
-from handover.shared.panda import Q_MAX, Q_MIN, CollisionScene
+from handover.shared.panda import Q_MAX, Q_MIN
 from handover.shared.settings import PlannerSettings
 from handover.shared.taxonomy import HOLDING_CLASSES
 
@@ -133,12 +136,19 @@ class _Runs:
 
 
 def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: float = DEFAULT_RESOLUTION_M,
-            progress: Progress = None, report: Report = None, compare_naive: bool = False) -> dict:
+            progress: Progress = None, report: Report = None, compare_naive: bool = False,
+            kernel: str | None = None) -> dict:
     """Solve every problem pair under ``directory`` (one sub-folder per set, or the folder
     itself when it holds pairs). Returns per-set and overall success and time percentiles,
     collision checks per second and, with ``compare_naive``, the naive planner's figures and
     the ratio of medians (see the module docstring). Refused pairs are skipped and reported;
     a directory without pairs is a ValueError."""
+    with spheres.use_kernel(kernel):
+        return {**_run_mbm(directory, time_limit_s, resolution_m, progress, report, compare_naive),
+                "sphere_kernel": spheres.resolve_kernel()}
+
+
+def _run_mbm(directory, time_limit_s, resolution_m, progress, report, compare_naive) -> dict:
     report = report or _stderr
     if not (isinstance(time_limit_s, (int, float)) and time_limit_s > 0):
         raise ValueError(f"time limit must be a positive number of seconds, got {time_limit_s!r}")
@@ -154,7 +164,7 @@ def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: floa
     total = sum(len(v) for v in sets.values())
     done, out, refused = 0, {}, []
     every, every_naive = _Runs(), _Runs()
-    rrt.sphere_scene(CollisionScene())  # warm the sphere model's caches outside the timed plans
+    rrt.warm_fast()  # the sphere model's caches and compiled kernel, outside the timed plans
     refused_before = rrt.STATS.judge_refused
     for name, pairs in sets.items():
         fast, naive, skipped = _Runs(), _Runs(), 0
@@ -169,7 +179,9 @@ def run_mbm(directory: str | Path, time_limit_s: float = 1.0, resolution_m: floa
                     progress(done, total)
                 continue
             scene, problem = loaded
-            for runs, whole, on in ((fast, every, True), (naive, every_naive, False)):
+            variants = ((fast, every, True), (naive, every_naive, False))
+            # which goes first alternates: the first plan on a new scene pays its first-use costs
+            for runs, whole, on in variants if done % 2 else variants[::-1]:
                 if not on and not compare_naive:
                     continue
                 t0 = time.perf_counter()
@@ -262,17 +274,24 @@ def _handover_pass(planner: Planner, n: int, seed: int, budget_s: float, progres
 
 
 def run_handover(n: int = 100, seed: int = 0, budget_s: float = 1.0, progress: Progress = None,
-                 settings: PlannerSettings | None = None, compare_naive: bool = False) -> dict:
+                 settings: PlannerSettings | None = None, compare_naive: bool = False,
+                 kernel: str | None = None) -> dict:
     """Plan ``n`` generated handover grasps (find goals + approach + RRT-Connect + timing).
     Times are over every request, planned or not (as before issue 20). With ``compare_naive`` the same requests run
     again with the sphere model off, in the same run (see the module docstring)."""
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
+    with spheres.use_kernel(kernel):
+        return {**_run_handover(n, seed, budget_s, progress, settings, compare_naive),
+                "sphere_kernel": spheres.resolve_kernel()}
+
+
+def _run_handover(n, seed, budget_s, progress, settings, compare_naive) -> dict:
     total = 2 * n if compare_naive else n
     planner = Planner(settings or PlannerSettings(seed=seed))
     with rrt.use_fast(True):
         planner.plan(handover_request(np.random.default_rng(seed + 10**6), "pinch-side"))  # warm-up (imports, caches)
-        rrt.sphere_scene(CollisionScene())  # the sphere model's own caches (fitted spheres, kinematics)
+        rrt.warm_fast()  # the sphere model's own caches (fitted spheres, kinematics) and compiled kernel
         times, result = _handover_pass(planner, n, seed, budget_s, progress, 0, total)
     out = {"fast_model": True, "n": n, "seed": seed, "budget_s": budget_s, **result, "targets": {"p50_ms": 50, "p95_ms": 200}}
     if compare_naive:
@@ -298,10 +317,11 @@ if __name__ == "__main__":
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-limit", type=float, default=1.0)
     ap.add_argument("--compare-naive", action="store_true")
+    ap.add_argument("--sphere-kernel", choices=spheres.KERNELS)
     a = ap.parse_args()
     try:
-        result = (run_mbm(a.mbm, a.time_limit, compare_naive=a.compare_naive) if a.mbm
-                  else run_handover(a.n, a.seed, compare_naive=a.compare_naive))
+        result = (run_mbm(a.mbm, a.time_limit, compare_naive=a.compare_naive, kernel=a.sphere_kernel) if a.mbm
+                  else run_handover(a.n, a.seed, compare_naive=a.compare_naive, kernel=a.sphere_kernel))
     except ValueError as exc:  # bad input: one line, no traceback
         sys.exit(f"planner bench: {' '.join(str(exc).split())}")
     print(json.dumps(result, indent=2))

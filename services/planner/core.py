@@ -70,6 +70,7 @@ from handover.services.planner.scene import (
 from handover.shared.geometry import pose_matrix
 from handover.shared.messages import Box, PlanFailure, PlanRequest, PlanResult
 from handover.shared.panda import GRIPPER_WIDTH_MAX, Q_MAX, Q_MIN
+from handover.shared.seeding import derive_seed
 from handover.shared.settings import PlannerSettings
 from handover.shared.taxonomy import GRASP_DEPTH_MIN, HOLDING_CLASSES, NOMINAL_BLOCK, extent_along
 
@@ -95,7 +96,8 @@ class Planner:
     def __init__(self, settings: PlannerSettings | None = None):
         self.settings = settings or PlannerSettings()
         self.ik = IKSolver(self.settings.ik_seeds, self.settings.seed)
-        self._count = 0
+        self._seed = self.settings.seed
+        self._searches = 0
 
     # -- entry point ---------------------------------------------------------------------------
 
@@ -104,7 +106,9 @@ class Planner:
         t0 = time.perf_counter()
         budget = min(request.time_budget_s, self.settings.max_budget_s)
         deadline = t0 + budget
-        self._count += 1
+        # every random draw of this request follows from the request alone (shared/seeding.py)
+        self._seed, self._searches = derive_seed(self.settings.seed, request.request_id, request.stamp_ns), 0
+        self.ik.reseed(self._seed)
         q_start = self._joint_vector(request.q_start, "q_start")
         if len(request.obstacles) > MAX_OBSTACLES:
             raise ValueError(f"{len(request.obstacles)} obstacles: more than {MAX_OBSTACLES} is not a scene")
@@ -138,9 +142,10 @@ class Planner:
 
     def _search(self, scene, qa, qb, deadline: float):
         left = deadline - time.perf_counter()
+        self._searches += 1
         return plan_joint(scene, qa, qb, max(0.0, left), self.settings.motion_resolution_m,
                           min(self.settings.simplify_s, max(0.0, left)), GRIPPER_WIDTH_MAX,
-                          seed=self.settings.seed + self._count)
+                          seed=derive_seed(self._seed, self._searches) % 2**31)
 
     # -- joint goals ---------------------------------------------------------------------------
 

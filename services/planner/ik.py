@@ -93,6 +93,10 @@ class IKSolver:
         self.n_seeds = n_seeds
         self._rng = np.random.default_rng(seed)
 
+    def reseed(self, seed: int) -> None:
+        """Restart the random seeds' generator (the planner does per request: shared/seeding.py)."""
+        self._rng = np.random.default_rng(seed)
+
     def _converge(self, target: pin.SE3, q0: np.ndarray, max_iters: int) -> tuple[np.ndarray, float, float, int]:
         """Newton-iterate from q0; returns (q, position error, rotation error, iterations).
 

@@ -15,21 +15,23 @@ per segment with the tighter weighted sum, and tests recheck paths at a finer st
 
 Fast checks (issue 20). RRT-Connect and OMPL's simplifier search with the sphere model of
 the Panda (services/planner/spheres.py) through a Python MotionValidator: a whole edge's states,
-at exactly the step :func:`segment_free` takes, in one numpy batch. A state the spheres call
-free is free under the meshes (they cover them); a state where the spheres touch is asked of the
-exact model before the edge is refused, so the fast search refuses nothing the exact one would
-take and the handover scenes plan no worse. Single states (OMPL's sampled states, start and
-goal) go straight to the exact check, which is cheaper than one numpy batch of one. The exact
-mesh check stays the judge: the final path must pass :func:`path_free`; if it ever refuses a
-path the fast search accepted, that is a bug of the cover, counted in ``STATS.judge_refused``,
-and the exact search runs instead. The straight segment first try stays exact.
+at exactly the step :func:`segment_free` takes, in one call. A state the spheres call free is
+free under the meshes (they cover them); a state where the spheres touch is asked of the exact
+model before the edge is refused, so the fast search refuses nothing the exact one would take
+and the handover scenes plan no worse. Single states (OMPL's sampled states, start and goal) go
+straight to the exact check. The exact mesh check stays the judge: the final path must pass
+:func:`path_free`; if it ever refuses a path the fast search accepted, that is a bug of the
+cover, counted in ``STATS.judge_refused``, and the exact search runs instead. The straight
+segment first try stays exact.
 
-The fast search is OFF by default (``FAST_DEFAULT``), because it measured no faster: in numpy a
-sphere batch costs about 8-15 us per state (forward kinematics, sphere-obstacle and
-sphere-sphere tests, a few hundred us of per-call overhead on top), against about 7 us for
-coal's exact check of one state, and RRT-Connect's edges here are short (median 30-60 states at
-the 1 cm step). ``plan(..., fast=True)`` or ``use_fast(True)`` turns it on;
-``handover planner bench --compare-naive`` measures both in one run.
+The fast search is ON by default (``FAST_DEFAULT``) where numba imports: its compiled kernel
+(sphere_kernel.py) checks an edge's states at under 1 us each, stopping at the first touched
+one in coarse-first order, against about 7 us for coal's exact check of one state; measured on
+MBM-style sets it plans 3.6-6.8x faster than the exact search where a search is needed
+(docs/bench.md). In numpy the sphere model measured no faster than the exact one (8-15 us a
+state plus a few hundred us a call), so without numba the default is off. ``plan(...,
+fast=...)`` or ``use_fast(...)`` overrides it; ``handover planner bench --compare-naive``
+measures both in one run.
 
 OMPL objects live only inside :func:`plan` (nanobind warns about leaks when they outlive the
 interpreter) and the validity checker does the minimum in Python: hand the 7 values to
@@ -148,8 +150,17 @@ class FastStats:
 
 
 STATS = FastStats()
-FAST_DEFAULT = False
-"""Whether plan() searches with the sphere model unless told (see the module docstring)."""
+
+
+def _numba_available() -> bool:
+    from handover.services.planner.spheres import resolve_kernel
+
+    return resolve_kernel() == "numba"
+
+
+FAST_DEFAULT = _numba_available()
+"""Whether plan() searches with the sphere model unless told: where its compiled kernel is
+available (see the module docstring)."""
 _FAST = [FAST_DEFAULT]
 
 
@@ -167,13 +178,26 @@ def use_fast(on: bool):
 _SPHERE_SCENES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+def warm_fast() -> float | None:
+    """Build the sphere model's caches and compile its kernel (or load it from numba's cache)
+    now, so that the first fast plan does not pay for it; the seconds compiling took, None
+    without the kernel."""
+    spheres = sphere_scene(CollisionScene())
+    if spheres is None or spheres.kernel is None:
+        return None
+    from handover.services.planner.sphere_kernel import warm
+
+    return warm()
+
+
 def sphere_scene(scene: CollisionScene, width: float = GRIPPER_WIDTH_MAX):
     """The sphere model of an exact scene (same obstacles, same self pairs), built once per
-    scene and width; None when the scene has an obstacle the sphere model cannot check."""
-    from handover.services.planner.spheres import SphereScene
+    scene, width and kernel (spheres.use_kernel); None when the scene has an obstacle the
+    sphere model cannot check."""
+    from handover.services.planner.spheres import SphereScene, resolve_kernel
 
     per = _SPHERE_SCENES.setdefault(scene, {})
-    key = round(float(width), 9)
+    key = (round(float(width), 9), resolve_kernel())
     if key not in per:
         try:
             per[key] = SphereScene.from_collision_scene(scene, width)
@@ -255,20 +279,31 @@ def _seed_once(ou, seed: int | None) -> None:
 
 
 PROBES = 6
-"""Exact checks of the coarsest states of an edge before its sphere batch (see _edge_checker)."""
+"""Exact checks of the coarsest states of an edge before its numpy sphere batch (see _edge_checker)."""
+FOLLOW = 16
+"""Touched states the compiled kernel hands back per call after the first (see _edge_checker)."""
 
 
 def _edge_checker(spheres, exact, resolution_m: float):
     """(qa, qb) -> True when the straight segment's states are free: the states
-    :func:`segment_free` would check (qb included, qa assumed checked).
+    :func:`segment_free` would check (qb included, qa assumed checked). A state is free when
+    the spheres do not touch, or when they touch and the exact model finds no contact; so the
+    answer is the exact check's answer, at the cost of the spheres where they are clear.
 
-    Why three steps. Most edges RRT-Connect tries are blocked, and a blocked edge is usually
-    refused by one of its coarsest states: a few exact checks (about 7 us each) refuse it for
-    less than one numpy batch costs (a few hundred us, nearly all of it per-call overhead). So
-    the goal end and the bisection-order coarsest states go to the exact model first; then the
-    sphere model takes all the states in one batch, and the exact model confirms only the
-    states where the spheres touch."""
+    With the compiled kernel (``spheres.kernel``): the kernel scans the edge's states in
+    sphere_kernel.edge_order (the coarsest first, then runs of neighbours) and stops at the
+    first touched one; the exact model decides it; if free, the kernel goes on from there,
+    handing back up to ``FOLLOW`` touched states at a time.
+
+    In numpy, three steps. Most edges RRT-Connect tries are blocked, and a blocked edge is
+    usually refused by one of its coarsest states: a few exact checks (about 7 us each) refuse
+    it for less than one numpy batch costs (a few hundred us, nearly all of it per-call
+    overhead). So the goal end and the bisection-order coarsest states go to the exact model
+    first; then the sphere model takes all the states in one batch, and the exact model
+    confirms only the states where the spheres touch."""
     lever = LEVER
+    if spheres.kernel is not None:
+        return _kernel_edge_checker(spheres, exact, resolution_m)
 
     def free(qa: np.ndarray, qb: np.ndarray) -> bool:
         n = max(1, math.ceil(float(lever @ np.abs(qb - qa)) / resolution_m))
@@ -287,6 +322,35 @@ def _edge_checker(spheres, exact, resolution_m: float):
             if k not in done and exact(qa + (k / n) * d):
                 return False
         return True
+
+    return free
+
+
+def _kernel_edge_checker(spheres, exact, resolution_m: float):
+    """_edge_checker's compiled form (qa, qb: float64 arrays of 7, as the validator makes them)."""
+    from handover.services.planner.sphere_kernel import edge_order
+
+    lever = LEVER
+    touches = spheres.kernel.touches
+    out = np.empty(FOLLOW, dtype=np.int64)
+
+    def free(qa: np.ndarray, qb: np.ndarray) -> bool:
+        n = max(1, math.ceil(float(lever @ np.abs(qb - qa)) / resolution_m))
+        order = edge_order(n)
+        d = qb - qa
+        start, limit = 0, 1
+        while True:
+            count = touches(qa, qb, n, order, start, limit, out)
+            if count < limit:  # scanned to the end
+                spheres.checked += n - start
+            else:
+                spheres.checked += int(out[count - 1]) + 1 - start
+            for i in range(count):
+                if exact(qa + (order[out[i]] / n) * d):
+                    return False
+            if count < limit:
+                return True
+            start, limit = int(out[count - 1]) + 1, FOLLOW
 
     return free
 

@@ -24,6 +24,7 @@ from concurrent.futures import Future
 
 import numpy as np
 
+from handover.services.planner import rrt
 from handover.services.planner.core import Planner
 from handover.shared import topics
 from handover.shared.messages import PlanRequest, PlanResult
@@ -99,7 +100,13 @@ class PlannerWorker:
 
 
 def setup(ctx: ServiceContext):
-    """Wire a Planner to the bus: the worker, the queryable, the heartbeat figures."""
+    """Wire a Planner to the bus: the worker, the queryable, the heartbeat figures. The sphere
+    model's compiled kernel is compiled (or loaded from numba's cache) first, so that the first
+    request does not wait for it (a cold compile takes several seconds)."""
+    if rrt.FAST_DEFAULT:
+        seconds = rrt.warm_fast()
+        if seconds is not None:
+            log.info("sphere kernel ready in %.2f s", seconds)
     worker = PlannerWorker(Planner(ctx.settings.planner), ctx.settings.planner.queue_depth, ctx.stop,
                            open_telemetry(ctx.settings, NAME))
     ctx.bus.queryable(topics.PLAN, worker.handle)

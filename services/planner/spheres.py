@@ -29,19 +29,25 @@ the spheres of the two geometries are tested against each other. Sphere self-col
 conservative like the scene checks (covering balls), never wrong in the unsafe direction, so it
 is kept; a sphere contact between two links is confirmed by the exact model like any other.
 
-What it costs, measured (``--bench``, and rrt.py's edges on MBM-style sets): 8-15 us per state
-in batches of 30-300 states, against about 7 us for one exact coal check called from Python.
-The batch is overhead-bound at RRT-Connect's edge lengths (a few hundred us per call, about
-150 numpy operations) and, per state, spends most on forward kinematics, the geometry-bound
-tests and the link2-link5 and link5-finger sphere pairs, whose bounding balls overlap in many
-ordinary poses. Numpy does not beat coal here; a compiled kernel (numba or C++) over the same
-spheres is what the issue's targets would need.
+Two implementations of the same checks. ``SphereScene(..., kernel=...)`` picks one:
+- ``"numpy"``, this module's own batched array code: the reference. 8-15 us a state in
+  batches of 30-300 states (``--bench``), a few hundred us of per-call overhead on top (about
+  150 numpy operations), so no faster than coal's exact check (about 7 us a state from
+  Python): overhead-bound at RRT-Connect's edge lengths.
+- ``"numba"``, the compiled kernel in ``sphere_kernel.py``: the same model and the same tests,
+  state by state, stopping at the first contact, an edge stopping at its first touched state;
+  0.8-2 us a state in batches, under 1 us along edges (``--bench``). The default wherever numba
+  imports (``kernel=None``); numpy otherwise.
+Both decide alike (tests/test_sphere_kernel.py compares them on thousands of states and edges).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import importlib.util
 import json
+import logging
 import math
 import time
 from collections.abc import Sequence
@@ -522,6 +528,92 @@ def geometry_levers(arm: ArmSpheres) -> np.ndarray:
     return lever
 
 
+KERNELS = ("numba", "numpy")
+"""The implementations of SphereScene's checks (see the module docstring)."""
+
+
+_CHOSEN: list[str | None] = [None]
+
+
+def resolve_kernel(kernel: str | None = None) -> str:
+    """``kernel`` checked, or for None the default: as ``use_kernel`` says, else numba where it
+    imports, else numpy."""
+    kernel = _CHOSEN[0] if kernel is None else kernel
+    if kernel is None:
+        return "numba" if importlib.util.find_spec("numba") is not None else "numpy"
+    if kernel not in KERNELS:
+        raise ValueError(f"sphere kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
+    return kernel
+
+
+@functools.cache
+def _warn_once(message: str) -> None:
+    logging.getLogger("handover.planner").warning("%s", message)
+
+
+@contextlib.contextmanager
+def use_kernel(kernel: str | None):
+    """Within the block, sphere scenes built without a kernel named use ``kernel`` (None: the
+    default). The bench's ``--sphere-kernel`` compares the two this way."""
+    before = _CHOSEN[0]
+    _CHOSEN[0] = None if kernel is None else resolve_kernel(kernel)
+    try:
+        yield
+    finally:
+        _CHOSEN[0] = before
+
+
+@dataclass(frozen=True)
+class _Tables:
+    """What a SphereScene needs of the arm alone (not of the obstacles), built once per gripper
+    width and self setting: building it took most of a scene's 1-2 ms."""
+
+    scene_geoms: np.ndarray
+    pairs: np.ndarray
+    g_count: np.ndarray
+    g_offset: np.ndarray
+    g_members: np.ndarray
+    p_count: np.ndarray
+    p_offset: np.ndarray
+    p_a: np.ndarray
+    p_b: np.ndarray
+    p_members: np.ndarray
+    frame_spheres: list
+    local_T: list
+    lever: np.ndarray
+
+
+@functools.lru_cache(maxsize=32)
+def _tables(width: float, include_self: bool) -> _Tables:
+    from handover.shared.panda import load_panda
+
+    arm = arm_spheres(width)
+    panda = load_panda()
+    pairs = [(int(cp.first), int(cp.second)) for cp in panda.collision_model.collisionPairs] if include_self else []
+    pairs = np.array(pairs, dtype=int).reshape(-1, 2)
+    # flat member lists, so that flagged (state, geometry) or (state, pair) rows expand to
+    # their spheres or sphere pairs with np.repeat instead of a Python loop
+    G = len(arm.names)
+    g_count = np.bincount(arm.geometry, minlength=G)
+    pa, pb = [], []
+    for a, b in pairs:
+        ia, ib = np.flatnonzero(arm.geometry == a), np.flatnonzero(arm.geometry == b)
+        A, B = np.meshgrid(ia, ib, indexing="ij")
+        pa.append(A.ravel())
+        pb.append(B.ravel())
+    p_count = np.array([len(x) for x in pa], dtype=int)
+    p_a = np.concatenate(pa) if pa else np.zeros(0, dtype=int)
+    frame_spheres = [np.flatnonzero(arm.frame == f) for f in range(8)]
+    out = _Tables(np.array(panda.scene_geometries), pairs, g_count, np.cumsum(g_count) - g_count,
+                  np.argsort(arm.geometry, kind="stable"), p_count, np.cumsum(p_count) - p_count, p_a,
+                  np.concatenate(pb) if pb else np.zeros(0, dtype=int), np.arange(len(p_a)), frame_spheres,
+                  [arm.local[idx].T.copy() for idx in frame_spheres], geometry_levers(arm))
+    for a in (out.scene_geoms, out.pairs, out.g_count, out.g_offset, out.g_members, out.p_count, out.p_offset, out.p_a,
+              out.p_b, out.p_members, out.lever, *out.frame_spheres, *out.local_T):
+        a.setflags(write=False)  # shared by every scene of this width
+    return out
+
+
 class SphereScene:
     """The sphere model of the Panda against fixed primitives: ``collides(qs)`` answers for many
     states at once, ``edge_collides`` for the states of a straight joint segment. Conservative:
@@ -536,50 +628,45 @@ class SphereScene:
     STRIDE = 4
     """States per group in the edge check's first pass (see ``edge_collides``)."""
 
-    def __init__(self, obstacles: Obstacles, include_self: bool = True, width: float | None = None):
-        from handover.shared.panda import GRIPPER_WIDTH_MAX, load_panda
+    def __init__(self, obstacles: Obstacles, include_self: bool = True, width: float | None = None,
+                 kernel: str | None = None):
+        from handover.shared.panda import GRIPPER_WIDTH_MAX
 
         self.width = GRIPPER_WIDTH_MAX if width is None else float(width)
-        self.arm = arm = arm_spheres(self.width)
+        self.arm = arm_spheres(self.width)
         self.obstacles = obstacles
         self.kin = kinematics()
-        panda = load_panda()
-        self._scene_geoms = np.array(panda.scene_geometries)
         self.include_self = include_self
         self.checked = 0
         """States checked so far, one per state (for checks-per-second figures)."""
-        pairs = [(int(cp.first), int(cp.second)) for cp in panda.collision_model.collisionPairs] if include_self else []
-        self._pairs = np.array(pairs, dtype=int).reshape(-1, 2)
-        # flat member lists, so that flagged (state, geometry) or (state, pair) rows expand to
-        # their spheres or sphere pairs with np.repeat instead of a Python loop
-        G = len(arm.names)
-        order = np.argsort(arm.geometry, kind="stable")
-        self._g_count = np.bincount(arm.geometry, minlength=G)
-        self._g_offset = np.cumsum(self._g_count) - self._g_count
-        self._g_members = order
-        pa, pb = [], []
-        for a, b in self._pairs:
-            ia, ib = np.flatnonzero(arm.geometry == a), np.flatnonzero(arm.geometry == b)
-            A, B = np.meshgrid(ia, ib, indexing="ij")
-            pa.append(A.ravel())
-            pb.append(B.ravel())
-        self._p_count = np.array([len(x) for x in pa], dtype=int)
-        self._p_offset = np.cumsum(self._p_count) - self._p_count
-        self._p_a = np.concatenate(pa) if pa else np.zeros(0, dtype=int)
-        self._p_b = np.concatenate(pb) if pb else np.zeros(0, dtype=int)
-        self._p_members = np.arange(len(self._p_a))
-        self._frame_spheres = [np.flatnonzero(arm.frame == f) for f in range(8)]
-        self._geom_frame = arm.bound_frame  # (G,)
-        self._local_T = [arm.local[idx].T.copy() for idx in self._frame_spheres]
-        self.lever = geometry_levers(arm)  # (G, 7)
+        t = _tables(self.width, bool(include_self))
+        self._scene_geoms, self._pairs = t.scene_geoms, t.pairs
+        self._g_count, self._g_offset, self._g_members = t.g_count, t.g_offset, t.g_members
+        self._p_count, self._p_offset, self._p_a, self._p_b, self._p_members = t.p_count, t.p_offset, t.p_a, t.p_b, t.p_members
+        self._frame_spheres, self._local_T = t.frame_spheres, t.local_T
+        self._geom_frame = self.arm.bound_frame  # (G,)
+        self.lever = t.lever  # (G, 7)
+        self.kernel_name = resolve_kernel(kernel)
+        self.kernel = None
+        """The compiled twin of these checks (sphere_kernel.Kernel), or None: numpy answers."""
+        if self.kernel_name == "numba":
+            try:
+                from handover.services.planner.sphere_kernel import Kernel
+            except ImportError as exc:  # installed but broken: the default falls back, a request does not
+                if kernel is not None or _CHOSEN[0] is not None:
+                    raise
+                _warn_once(f"the numba sphere kernel does not import ({exc}); checking spheres in numpy")
+                self.kernel_name = "numpy"
+            else:
+                self.kernel = Kernel(self)
 
     @classmethod
     def from_primitives(cls, spheres=(), capsules=(), boxes=(), cylinders=(), include_self: bool = True,
-                        width: float | None = None) -> SphereScene:
-        return cls(obstacles_from_primitives(spheres, capsules, boxes, cylinders), include_self, width)
+                        width: float | None = None, kernel: str | None = None) -> SphereScene:
+        return cls(obstacles_from_primitives(spheres, capsules, boxes, cylinders), include_self, width, kernel)
 
     @classmethod
-    def from_collision_scene(cls, scene, width: float | None = None) -> SphereScene:
+    def from_collision_scene(cls, scene, width: float | None = None, kernel: str | None = None) -> SphereScene:
         """The same obstacles (already padded) and the same self pairs as an exact
         ``CollisionScene``. Reads the scene's geometry model: CollisionScene keeps no list of
         its primitives (a public accessor there would be cleaner; shared/panda.py is not this
@@ -589,13 +676,13 @@ class SphereScene:
         n_robot = len(load_panda().collision_model.geometryObjects)
         geom = scene._geom
         shapes = [(obj.geometry, obj.placement.homogeneous) for obj in list(geom.geometryObjects)[n_robot:]]
-        return cls(obstacles_from_shapes(shapes), include_self=scene._self_pairs > 0, width=width)
+        return cls(obstacles_from_shapes(shapes), include_self=scene._self_pairs > 0, width=width, kernel=kernel)
 
     def collides(self, qs) -> np.ndarray:
         """(N,) True where the spheres of state qs[n] (N, 7) touch an obstacle or each other."""
         qs = np.asarray(qs, dtype=float).reshape(-1, 7)
         self.checked += len(qs)
-        return self._touch(qs, None)
+        return self.kernel.collides(qs) if self.kernel is not None else self._touch(qs, None)
 
     def _touch(self, qs: np.ndarray, grow: np.ndarray | None) -> np.ndarray:
         """(N,) True where the spheres of qs, each geometry's grown by grow[n, g] (m; None: 0),
@@ -656,6 +743,8 @@ class SphereScene:
         d = qb - qa
         n = int(n)
         self.checked += n
+        if self.kernel is not None:  # every state as itself: the set the two passes below are exact for
+            return self.kernel.edge_collides(qa, qb, n)
         ks = np.arange(1, n + 1)
         s = self.STRIDE
         if n <= 2 * s:
@@ -675,26 +764,39 @@ class SphereScene:
 
 
 def _benchmark(n: int = 20000, seed: int = 0) -> dict[str, float]:
-    """Sphere-model states per second against the exact model's timing scene, in batches of
-    the sizes edges have."""
+    """States per second of each sphere kernel (numpy, and numba where it imports) against the
+    exact model's timing scene: in batches of the sizes edges have, and along random edges
+    (``edge_collides``, every state of 100 edges); and of the exact model, state by state."""
     from handover.shared.panda import Q_MAX, Q_MIN, _handover_like_scene
 
     exact = _handover_like_scene()
-    fast = SphereScene.from_collision_scene(exact)
-    qs = np.random.default_rng(seed).uniform(Q_MIN, Q_MAX, size=(n, 7))
+    rng = np.random.default_rng(seed)
+    qs = rng.uniform(Q_MIN, Q_MAX, size=(n, 7))
+    edges = [(q, np.clip(q + rng.normal(0, 0.8, 7), Q_MIN, Q_MAX)) for q in qs[:100]]
     out = {}
-    for batch in (1, 16, 64, 256):
+    kernels = ["numpy"] + (["numba"] if resolve_kernel() == "numba" else [])
+    hits = {}
+    for kernel in kernels:
+        fast = SphereScene.from_collision_scene(exact, kernel=kernel)
+        fast.collides(qs[:2])  # compiled (or loaded from numba's cache) before the clock starts
+        for batch in (1, 16, 64, 256):
+            t0 = time.perf_counter()
+            for i in range(0, n, batch):
+                fast.collides(qs[i:i + batch])
+            out[f"{kernel}_states_per_s_batch{batch}"] = n / (time.perf_counter() - t0)
         t0 = time.perf_counter()
-        for i in range(0, n, batch):
-            fast.collides(qs[i:i + batch])
-        out[f"sphere_states_per_s_batch{batch}"] = n / (time.perf_counter() - t0)
+        for qa, qb in edges:
+            fast.edge_collides(qa, qb, 200)
+        out[f"{kernel}_edge_states_per_s"] = 200 * len(edges) / (time.perf_counter() - t0)
+        hits[kernel] = fast.collides(qs)
     t0 = time.perf_counter()
     exact_hit = np.array([exact.collides(q) for q in qs])
     out["exact_states_per_s"] = n / (time.perf_counter() - t0)
-    fast_hit = fast.collides(qs)
     out["exact_collision_fraction"] = float(exact_hit.mean())
-    out["sphere_collision_fraction"] = float(fast_hit.mean())
-    out["sphere_free_exact_collides"] = float((~fast_hit & exact_hit).sum())
+    out["sphere_collision_fraction"] = float(hits["numpy"].mean())
+    out["sphere_free_exact_collides"] = float((~hits["numpy"] & exact_hit).sum())
+    if "numba" in hits:
+        out["numba_numpy_disagree"] = float((hits["numba"] != hits["numpy"]).sum())
     return out
 
 
@@ -704,7 +806,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="Fit, check or time the Panda's sphere model.")
     ap.add_argument("--write", action="store_true", help=f"fit the spheres and write {MODULE.name}")
     ap.add_argument("--check", action="store_true", help="say whether the shipped spheres cover the installed meshes")
-    ap.add_argument("--bench", action="store_true", help="states per second, sphere model against exact")
+    ap.add_argument("--bench", action="store_true", help="states per second, sphere model (numpy, numba) against exact")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cell", type=float, default=CELL_M, help="target piece size (m)")
     a = ap.parse_args(argv)

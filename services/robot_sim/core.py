@@ -5,7 +5,8 @@ real driver replaces only the shell. No bus, no clock, no threads: simulated tim
 in :meth:`RobotSim.step`.
 
 The arm
-  A trajectory command is checked against handover.shared.panda's limits before it is accepted: every
+  A trajectory command is checked (handover.shared.motion, the check every robot backend shares)
+  against handover.shared.panda's limits before it is accepted: every
   position inside [Q_MIN, Q_MAX], every sampled velocity and the velocity implied by successive
   positions within V_MAX, the acceleration implied by successive velocities within A_MAX (all
   with ``limit_slack`` for sampling), at rest at both ends, starting within
@@ -41,12 +42,12 @@ The gripper
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from handover.shared.geometry import quat_matrix
-from handover.shared.messages import RobotCommand, RobotState, Trajectory, Truth, trajectory_problem
+from handover.shared.messages import RobotCommand, RobotState, Trajectory, Truth
+from handover.shared.motion import AT_REST, LIMIT_EPS, Ack, check_trajectory, latch_refusal  # noqa: F401  (re-exported)
 from handover.shared.panda import (
     A_MAX,
     GRIPPER_WIDTH_MAX,
@@ -54,69 +55,12 @@ from handover.shared.panda import (
     Q_HOME,
     Q_MAX,
     Q_MIN,
-    V_MAX,
     tcp_pose,
 )
 from handover.shared.settings import RobotSimSettings
 
-AT_REST = 1e-3
-"""Joint speed (rad/s) below which a trajectory end or the arm counts as at rest."""
-LIMIT_EPS = 1e-6
-"""Rounding allowance (rad) on the position limits."""
 TABLE_TOP = 0.0
 """panda_link0's z of the table top: where a released block lands."""
-
-
-@dataclass(frozen=True)
-class Ack:
-    """What became of a command: accepted, or refused with the reason."""
-
-    accepted: bool
-    reason: str = ""
-
-
-def check_trajectory(traj: Trajectory, q: np.ndarray, dq: np.ndarray, start_tol: float, slack: float) -> str | None:
-    """Why the arm at (q, dq) may not run ``traj`` (None: it may). Limits from handover.shared.panda."""
-    n = len(traj.times)
-    if n < 1:
-        return "empty trajectory"
-    problem = trajectory_problem(traj.times, traj.positions, traj.velocities)  # again: it may come unvalidated
-    if problem is not None:
-        return problem
-    t, P, V = np.asarray(traj.times, dtype=float), np.asarray(traj.positions, dtype=float), np.asarray(traj.velocities, dtype=float)
-    if t[0] < 0:
-        return f"first time {t[0]:.3f} s is negative"
-    low, high = np.argwhere(P < Q_MIN - LIMIT_EPS), np.argwhere(P > Q_MAX + LIMIT_EPS)
-    for bad, bound in ((low, Q_MIN), (high, Q_MAX)):
-        if len(bad):
-            k, j = (int(v) for v in bad[0])
-            return f"sample {k}: joint {j + 1} at {P[k, j]:.4f} rad is outside [{Q_MIN[j]:.4f}, {Q_MAX[j]:.4f}]"
-    vlim = V_MAX * (1 + slack)
-    over = np.argwhere(np.abs(V) > vlim)
-    if len(over):
-        k, j = (int(v) for v in over[0])
-        return f"sample {k}: joint {j + 1} velocity {V[k, j]:.3f} rad/s exceeds V_MAX {V_MAX[j]:.3f}"
-    if n > 1:
-        dt = np.diff(t)[:, None]
-        implied = np.abs(np.diff(P, axis=0)) / dt
-        over = np.argwhere(implied > vlim + 1e-9)
-        if len(over):
-            k, j = (int(v) for v in over[0])
-            return f"samples {k}-{k + 1}: joint {j + 1} moves at {implied[k, j]:.3f} rad/s, over V_MAX {V_MAX[j]:.3f}"
-        acc = np.abs(np.diff(V, axis=0)) / dt
-        over = np.argwhere(acc > A_MAX * (1 + slack) + 1e-9)
-        if len(over):
-            k, j = (int(v) for v in over[0])
-            return f"samples {k}-{k + 1}: joint {j + 1} accelerates at {acc[k, j]:.2f} rad/s^2, over A_MAX {A_MAX[j]:.2f}"
-    if np.abs(V[0]).max() > AT_REST or np.abs(V[-1]).max() > AT_REST:
-        return "a trajectory must start and end at rest"
-    gap = np.abs(P[0] - q)
-    if gap.max() > start_tol:
-        j = int(gap.argmax())
-        return f"starts {gap[j]:.4f} rad from the arm at joint {j + 1} (tolerance {start_tol:.4f})"
-    if np.abs(dq).max() > AT_REST:
-        return "the arm is moving: stop it first"
-    return None
 
 
 def _extent(R: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -197,12 +141,9 @@ class RobotSim:
         return Ack(True)
 
     def _refusal(self, cmd: RobotCommand) -> str | None:
-        if cmd.kind == "stop":
-            if cmd.reset and cmd.estop:
-                return "a stop cannot both latch (estop) and reset"
-            return None
-        if self._latched:
-            return "estopped: send a stop with reset first"
+        latch = latch_refusal(cmd, self._latched)
+        if latch is not None or cmd.kind == "stop":
+            return latch
         if cmd.kind == "trajectory":
             if self.mode in ("executing", "stopping"):
                 return f"busy ({self.mode} {self._traj_id or 'a stop'}): stop first"

@@ -1,0 +1,240 @@
+"""``handover franka bench``: the Franka driver on franky-sim, measured from the bus.
+
+Real processes, as deployed: franky-sim (a simulated FR3 over MuJoCo, headless, on a free
+loopback address) and ``python -m handover.services.franka`` with its own Zenoh session; this
+process is a bus peer that commands and watches, as the executive would. Every figure comes from
+the RobotStates the driver publishes, on this process's clock:
+
+- ``tracking``: trajectories timed as the planner times them (``planner.timing.parameterize``,
+  within the FR3's limits as franky caps them), executed; each RobotState while the plan runs
+  (``trajectory_progress`` still advancing) is compared with the plan at that progress:
+  max and RMS over joints and states, rad. The driver's own figure (it compares every tick,
+  in the robot's time) is reported beside it.
+- ``estop``: a trajectory under way (at ``ESTOP_AT`` of its duration), an estop command goes
+  out; figures from that publish to the first RobotState in mode ``estopped`` and to the first
+  with every joint slower than ``still_rad_s`` (then it is checked to stay put for
+  ``STAY_S``). The speed at the estop is reported: stopping is physics, not only latency.
+- ``rate``: RobotStates per second over the run, and the slowest one-second window.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+
+from handover.frankysim import STILL_RAD_S, FrankySim, driver_env
+from handover.services.planner.timing import parameterize
+from handover.shared import topics
+from handover.shared.bus import Bus, free_port, wait_for
+from handover.shared.messages import RobotCommand, RobotState, Trajectory
+from handover.shared.motion import sample
+from handover.shared.panda import FR3_LIMITS, PANDA_LIMITS
+from handover.shared.settings import BusSettings, Settings
+
+ESTOP_AT = 0.4
+"""An estop goes out this far into its trajectory (the arm near full speed)."""
+STAY_S = 0.3
+"""After standing still, the arm must stay within STAY_RAD of where it stopped for this long."""
+STAY_RAD = 0.005
+LIMITS = FR3_LIMITS.scaled(1.0, PANDA_LIMITS)
+"""The FR3's limits within franky's caps (its defaults are the Panda's): what the driver checks."""
+TRACK_OFFSETS = (
+    (0.5, 0.3, -0.3, 0.4, 0.3, -0.3, 0.5),
+    (-0.6, -0.2, 0.4, -0.3, -0.4, 0.4, -0.6),
+    (0.3, 0.5, 0.2, 0.5, -0.3, 0.3, 0.9),
+)
+"""Goals of the tracking runs, relative to franky-sim's start pose (all within the FR3's range)."""
+ESTOP_SWING = np.array([1.0, 0.3, 0.0, 0.3, 0.0, 0.0, 0.0])
+"""The estop runs swing this far and back, alternately."""
+
+
+def _stats_ms(values_s: list[float]) -> dict | None:
+    if not values_s:
+        return None
+    a = np.asarray(values_s) * 1e3
+    return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
+            "max_ms": round(float(a.max()), 2), "min_ms": round(float(a.min()), 2)}
+
+
+class _Watch:
+    """Every RobotState with its arrival time, and the driver's heartbeat."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.states: list[tuple[float, RobotState]] = []
+        self.status = None
+
+    def on_state(self, s: RobotState) -> None:
+        with self.lock:
+            self.states.append((time.perf_counter(), s))
+
+    def last(self) -> RobotState | None:
+        with self.lock:
+            return self.states[-1][1] if self.states else None
+
+    def since(self, k: int) -> list[tuple[float, RobotState]]:
+        with self.lock:
+            return self.states[k:]
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.states)
+
+
+def _start_driver(cell: str, port: int, host: str) -> subprocess.Popen:
+    env = {**os.environ, "HANDOVER_CELL": cell, "HANDOVER_BUS__LISTEN": f'["tcp/127.0.0.1:{port}"]', "HANDOVER_BUS__CONNECT": "[]",
+           "HANDOVER_BUS__MULTICAST_SCOUTING": "false", "HANDOVER_HEARTBEAT_S": "0.5", "HANDOVER_TELEMETRY__SINK": "off",
+           **driver_env(host)}
+    return subprocess.Popen([sys.executable, "-m", "handover.services.franka"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+class _Bench:
+    def __init__(self, bus: Bus, watch: _Watch, cell: str, say):
+        self.bus, self.watch, self.cell, self.say, self.n = bus, watch, cell, say, 0
+
+    def send(self, kind: str, **kw) -> str:
+        self.n += 1
+        cid = f"bench-{kind}-{self.n}"
+        self.bus.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=time.time_ns(), cell=self.cell, command_id=cid, kind=kind, **kw))
+        return cid
+
+    def plan(self, *goals) -> Trajectory:
+        q = np.array(self.watch.last().q)
+        self.n += 1
+        return parameterize(np.array([q, *goals]), max_velocity=LIMITS.v_max, max_acceleration=LIMITS.a_max,
+                            trajectory_id=f"bench-{self.n}")
+
+    def run(self, traj: Trajectory) -> tuple[str, int]:
+        k = self.watch.count()
+        cid = self.send("trajectory", trajectory=traj)
+        if not wait_for(lambda: self._seen(cid, k), 5, 0.002):
+            raise RuntimeError(f"the driver did not take {traj.trajectory_id}: {self.watch.last().rejected_reason}")
+        return cid, k
+
+    def _seen(self, cid: str, k: int) -> bool:
+        s = self.watch.last()
+        if s.rejected_command_id == cid:
+            raise RuntimeError(f"the driver refused {cid}: {s.rejected_reason}")
+        return s.last_command_id == cid and any(st.mode == "executing" for _t, st in self.watch.since(k))
+
+    def idle(self, timeout: float) -> bool:
+        return wait_for(lambda: self.watch.last().mode == "idle", timeout, 0.005)
+
+
+def tracking(b: _Bench, q0: np.ndarray) -> dict:
+    errs, per = [], []
+    paths = [[q0 + np.asarray(o)] for o in TRACK_OFFSETS] + [[q0 + 0.5 * np.asarray(TRACK_OFFSETS[0]), q0]]
+    for path in paths:
+        traj = b.plan(*path)
+        _, k = b.run(traj)
+        if not b.idle(traj.duration + 10):
+            raise RuntimeError(f"{traj.trajectory_id} did not finish: {b.watch.last()}")
+        t, P, V = np.asarray(traj.times), np.asarray(traj.positions), np.asarray(traj.velocities)
+        mine, last = [], -1.0
+        for _t, s in b.watch.since(k):
+            if s.trajectory_id != traj.trajectory_id or s.mode != "executing" or s.trajectory_progress <= last:
+                continue
+            last = s.trajectory_progress
+            ref, _ = sample(t, P, V, t[0] + s.trajectory_progress * (t[-1] - t[0]))
+            mine.append(np.abs(np.asarray(s.q) - ref))
+        end = b.watch.last()
+        m = np.array(mine)
+        errs.append(m)
+        per.append({"trajectory": traj.trajectory_id, "duration_s": round(traj.duration, 3), "states": len(mine),
+                    "peak_speed_rad_s": round(float(np.abs(V).max()), 3),
+                    "max_rad": round(float(m.max()), 5), "rms_rad": round(float(np.sqrt(np.mean(m ** 2))), 5),
+                    "end_error_rad": round(float(np.abs(np.asarray(end.q) - P[-1]).max()), 5),
+                    "completed": end.trajectory_progress == 1.0 and end.rejected_command_id != traj.trajectory_id})
+        b.say(f"tracked {traj.trajectory_id}: {per[-1]['duration_s']} s, max {per[-1]['max_rad']} rad, rms {per[-1]['rms_rad']} rad")
+    a = np.concatenate(errs)
+    return {"max_rad": round(float(a.max()), 5), "rms_rad": round(float(np.sqrt(np.mean(a ** 2))), 5), "states": int(len(a)),
+            "trajectories": per}
+
+
+def estops(b: _Bench, q0: np.ndarray, n: int) -> dict:
+    to_mode, to_still, speeds, stayed, missed = [], [], [], 0, 0
+    for i in range(n):
+        goal = q0 + (ESTOP_SWING if i % 2 == 0 else -ESTOP_SWING)
+        traj = b.plan(goal)
+        _, k = b.run(traj)
+        at = traj.duration * ESTOP_AT
+        wait_for(lambda: b.watch.last().trajectory_id == traj.trajectory_id and b.watch.last().trajectory_progress >= ESTOP_AT,
+                 at + 5, 0.001)
+        speeds.append(float(np.abs(b.watch.last().dq).max()))
+        k = b.watch.count()
+        t0 = time.perf_counter()
+        b.send("stop", estop=True)
+        ok = wait_for(lambda: any(s.mode == "estopped" and max(abs(v) for v in s.dq) < STILL_RAD_S for _t, s in b.watch.since(k)), 5, 0.001)
+        seen = b.watch.since(k)
+        t_mode = next((t for t, s in seen if s.mode in ("stopping", "estopped")), None)
+        t_still = next((t for t, s in seen if max(abs(v) for v in s.dq) < STILL_RAD_S), None)
+        if not ok or t_mode is None or t_still is None:
+            missed += 1
+        else:
+            to_mode.append(t_mode - t0)
+            to_still.append(t_still - t0)
+            q_stop = np.asarray(next(s for t, s in seen if t == t_still).q)
+            time.sleep(STAY_S)
+            drift = max(float(np.abs(np.asarray(s.q) - q_stop).max()) for _t, s in b.watch.since(k) if _t >= t_still)
+            stayed += drift <= STAY_RAD
+        b.send("stop", reset=True)
+        if not wait_for(lambda: b.watch.last().mode == "idle", 5, 0.005):
+            raise RuntimeError(f"the estop latch did not clear on reset: {b.watch.last()}")
+        # back to the start pose for the next swing
+        traj = b.plan(q0)
+        b.run(traj)
+        b.idle(traj.duration + 10)
+    return {"n": n, "missed": missed, "speed_at_estop_rad_s": round(float(np.median(speeds)), 3) if speeds else None,
+            "to_stop_begun": _stats_ms(to_mode), "to_standing_still": _stats_ms(to_still), "still_rad_s": STILL_RAD_S,
+            "stayed_still": stayed}
+
+
+def run(n_estops: int = 10, log=None) -> dict:
+    """The whole bench (about 30 s on two cores); figures as documented in the module."""
+    if n_estops < 1:
+        raise ValueError("n_estops must be at least 1")
+    say = log or (lambda _m: None)
+    cell = "fbench" + uuid.uuid4().hex[:6]
+    port, me = free_port(), free_port()
+    watch = _Watch()
+    with FrankySim() as sim:
+        say(f"franky-sim on {sim.host}")
+        driver = _start_driver(cell, port, sim.host)
+        bus = Bus(Settings(cell=cell, bus=BusSettings(listen=[f"tcp/127.0.0.1:{me}"], connect=[f"tcp/127.0.0.1:{port}"])), "bench")
+        try:
+            bus.subscribe(topics.ROBOT_STATE, watch.on_state)
+            bus.subscribe(topics.STATUS, lambda s: setattr(watch, "status", s), service="franka")
+            if not wait_for(lambda: watch.count() > 20, 60):
+                raise RuntimeError("the driver publishes no RobotState: " + (driver.stderr.read()[-800:] if driver.poll() is not None else "still running"))
+            b = _Bench(bus, watch, cell, say)
+            q0 = np.array(watch.last().q)
+            t_start, n_start = time.perf_counter(), watch.count()
+            track = tracking(b, q0)
+            stops = estops(b, q0, n_estops)
+            t_end = time.perf_counter()
+            arrivals = np.array([t for t, _s in watch.since(n_start)])
+            windows = [np.count_nonzero((arrivals >= a) & (arrivals < a + 1.0)) for a in np.arange(t_start, t_end - 1.0, 0.5)]
+            rate = {"mean_hz": round(float((len(arrivals) - 1) / (arrivals[-1] - arrivals[0])), 1),
+                    "slowest_1s_window": int(min(windows)) if windows else None, "states": int(len(arrivals))}
+            done_ns = time.time_ns()  # a heartbeat from after the last trajectory ended
+            wait_for(lambda: watch.status is not None and watch.status.stamp_ns > done_ns, 3)
+            d = watch.status.detail if watch.status is not None else {}
+            track["driver_last"] = {k: d.get(k) for k in ("tracking_trajectory", "tracking_max_rad", "tracking_rms_rad", "settle_s")}
+            rate["robot_clock_rate"] = d.get("robot_clock_rate")  # franky-sim's seconds per wall second, lately
+        finally:
+            bus.close()
+            driver.send_signal(signal.SIGTERM)
+            try:
+                driver.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                driver.kill()
+    return {"robot": "franky-sim FR3 (MuJoCo), franka driver at its defaults, model fr3", "tracking": track, "estop": stops,
+            "rate": rate}
