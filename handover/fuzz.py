@@ -32,7 +32,6 @@ import json
 import math
 import random
 import shutil
-import socket
 import struct
 import tempfile
 import threading
@@ -49,6 +48,7 @@ from pydantic import BaseModel
 
 from handover.shared import messages as m
 from handover.shared import topics
+from handover.shared.bus import free_port_block
 from handover.shared.codec import (
     MAGIC,
     MAX_ARRAYS,
@@ -604,22 +604,10 @@ def rss_kib(pid: int | None) -> tuple[int | None, int | None]:
 
 def free_base_port(n: int, tries: int = 200) -> int:
     """A base port with ``n`` consecutive free loopback ports from it (the launcher's layout)."""
-    rng = random.Random()
-    for _ in range(tries):
-        base = rng.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise FuzzError(f"no {n} consecutive free loopback ports found")
+    try:
+        return free_port_block(n, tries=tries)
+    except ValueError as exc:
+        raise FuzzError(str(exc)) from None
 
 
 class _Senders:

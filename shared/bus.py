@@ -313,6 +313,29 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def free_port_block(n: int, host: str = "127.0.0.1", tries: int = 200) -> int:
+    """A base port with ``n`` consecutive ports free on ``host`` from it (the launcher's layout:
+    a router and one port per service); ValueError when none is found in ``tries`` draws."""
+    import random
+
+    rng = random.Random()
+    for _ in range(tries):
+        base = rng.randint(20000, 60000)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket()
+                socks.append(s)
+                s.bind((host, base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise ValueError(f"no {n} consecutive free ports on {host} found in {tries} tries")
+
+
 def wait_for(predicate: Callable[[], bool], timeout: float, period: float = 0.05) -> bool:
     """Poll ``predicate`` until it holds or ``timeout`` s pass; True if it held."""
     deadline = time.monotonic() + timeout

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import random
-import socket
 import subprocess
 import sys
 import tempfile
@@ -13,28 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from handover.shared.bus import Bus, free_port  # noqa: F401  (tests import it from here)
+from handover.shared.bus import Bus, free_port, free_port_block  # noqa: F401  (tests import them from here)
 from handover.shared.settings import BusSettings, Settings
-
-
-def free_port_block(n: int) -> int:
-    """A base port with ``n`` consecutive free loopback ports from it."""
-    for _ in range(200):
-        base = random.randint(20000, 60000)
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
-
 
 _SERVICE_CACHE = Path(tempfile.mkdtemp(prefix="handover-test-cache-"))
 """The cache folder of the services the tests start (their panels' trial ledgers and tokens)."""
