@@ -45,7 +45,7 @@ def executable() -> str | None:
 
 
 def available() -> str | None:
-    """Why franky-sim cannot run here (None: it can): for a test's skip reason."""
+    """Why franky-sim cannot run here (None: it can): the reason a franky-sim test fails with."""
     if executable() is None:
         return "franky-sim is not installed (pip install 'handover[franka]')"
     try:

@@ -20,7 +20,14 @@ from handover.shared.motion import sample
 from handover.shared.panda import FR3_LIMITS, FR3_Q_MAX, PANDA_LIMITS, Q_MAX
 from tests.conftest import free_port, loopback_settings, start_service
 
-pytestmark = pytest.mark.skipif(available() is not None, reason=f"franky-sim cannot run here: {available()}")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _franky_sim_runs():
+    """franky-sim is a dev dependency (.ci/run installs it): where it cannot run, these tests fail
+    with the reason rather than skip, since a skipped test proves nothing."""
+    why = available()
+    assert why is None, f"franky-sim cannot run here: {why}"
 
 LIMITS = FR3_LIMITS.scaled(1.0, PANDA_LIMITS)
 """What the driver checks for an FR3 (franky caps it at the Panda's numbers)."""
