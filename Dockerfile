@@ -18,6 +18,10 @@ ARG TELEMETRY=false
 # The Franka driver's franky (and franky-sim) only in the franka image (FRANKA=true; compose's
 # franka profile builds it as handover-franka).
 ARG FRANKA=false
+# foxglove-sdk (about 55 MB), the ROS 2 bridge's Foxglove server, only in the bridge's image
+# (ROS_BRIDGE=true; compose's ros profile builds it as handover-ros). Without it the bridge still
+# publishes ROS 2 topics; only ros_bridge.foxglove_port needs it.
+ARG ROS_BRIDGE=false
 
 # NUMBA_CACHE_DIR: the planner's compiled sphere kernel (numba) caches its machine code, and the
 # installed package's own folder is on the read-only root; /tmp is the one writable place. It
@@ -45,6 +49,11 @@ RUN extras=""; \
       true) extras="${extras:+$extras,}franka" ;; \
       false) ;; \
       *) echo "FRANKA must be true or false, not '$FRANKA'" >&2; exit 1 ;; \
+    esac; \
+    case "${ROS_BRIDGE:-false}" in \
+      true) extras="${extras:+$extras,}ros_bridge" ;; \
+      false) ;; \
+      *) echo "ROS_BRIDGE must be true or false, not '$ROS_BRIDGE'" >&2; exit 1 ;; \
     esac; \
     pip install ."${extras:+[$extras]}"
 

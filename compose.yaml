@@ -112,6 +112,7 @@ services:
       - bus-tasker:/keys/tasker
       - bus-robot_sim:/keys/robot_sim
       - bus-franka:/keys/franka
+      - bus-ros_bridge:/keys/ros_bridge
       - bus-panel:/keys/panel
 
   zenohd:
@@ -212,6 +213,33 @@ services:
     volumes:
       - bus-franka:/run/handover-bus:ro
 
+  # ROS 2 and Foxglove (docs/ros2.md): the `ros` profile adds the bridge, which republishes the
+  # cell as rmw_zenoh topics through zenohd and serves Foxglove on
+  # ws://localhost:${FOXGLOVE_HOST_PORT:-8765}:
+  #   docker compose -p handover --profile ros up
+  ros_bridge:
+    <<: *handover
+    profiles: ["ros"]
+    image: handover-ros:latest
+    build:
+      <<: *build
+      args:
+        PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim}
+        TELEMETRY: ${WITH_TELEMETRY:-false}
+        ROS_BRIDGE: "true"
+    mem_limit: 384m  # peak 168 MiB bridging the bundled feed at 30 fps with Foxglove on
+    command: ["python", "-m", "handover.services.ros_bridge"]
+    environment:
+      <<: *handover-env
+      HANDOVER_BUS__USER: ros_bridge
+      HANDOVER_ROS_BRIDGE__DOMAIN_ID: ${ROS_DOMAIN_ID:-0}
+      HANDOVER_ROS_BRIDGE__FOXGLOVE_PORT: "8765"
+      HANDOVER_ROS_BRIDGE__FOXGLOVE_HOST: 0.0.0.0
+    volumes:
+      - bus-ros_bridge:/run/handover-bus:ro
+    ports:
+      - "127.0.0.1:${FOXGLOVE_HOST_PORT:-8765}:8765"
+
   panel:
     <<: *handover
     mem_limit: 320m
@@ -251,5 +279,6 @@ volumes:
   bus-tasker:
   bus-robot_sim:
   bus-franka:
+  bus-ros_bridge:
   bus-panel:
   panel-data:

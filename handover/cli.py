@@ -32,7 +32,7 @@ from handover.cli_planner import app as planner_app
 from handover.cli_world import app as world_app
 from handover.shared.runtime import stop_on_signals
 from handover.shared.settings import Settings
-from handover.shared.topics import SERVICES
+from handover.shared.topics import EXTRAS, SERVICES
 
 def input_error_lines(exc: BaseException) -> list[str] | None:
     """The lines to print for an error of the user's input (a bad recording, a bad model, a bad
@@ -148,7 +148,10 @@ def up(
     cell: CellOpt = None,
     base_port: PortOpt = None,
     only: Annotated[Optional[str], typer.Option(help=f"Comma-separated subset of: {', '.join(SERVICES)}; franka (a real arm "
-                                                     "or franky-sim, docs/franka.md) in robot_sim's place.")] = None,
+                                                     "or franky-sim, docs/franka.md) in robot_sim's place; ros_bridge "
+                                                     "(ROS 2 and Foxglove, docs/ros2.md).")] = None,
+    with_: Annotated[Optional[str], typer.Option("--with", help=f"Comma-separated optional extras to start beside the services: "
+                                                                f"{', '.join(EXTRAS)} (docs/ros2.md).")] = None,
 ) -> None:
     """Start every service as its own process on loopback; restart crashed ones; Ctrl-C stops all.
 
@@ -161,6 +164,11 @@ def up(
     _configure_logging()
     settings = _settings(cell, base_port)
     services = tuple(s.strip() for s in only.split(",")) if only else SERVICES
+    extras = tuple(s.strip() for s in with_.split(",")) if with_ else ()
+    if set(extras) - set(EXTRAS):
+        raise typer.BadParameter(f"unknown extras {sorted(set(extras) - set(EXTRAS))}; expected some of {', '.join(EXTRAS)}",
+                                 param_hint="--with")
+    services = tuple(dict.fromkeys((*services, *extras)))
     try:
         launcher = Launcher(settings, services)
     except ValueError as exc:

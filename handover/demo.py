@@ -13,6 +13,15 @@ Why a proxy, not a file per service: every process streams to the proxy, so the 
 .rrd with one recording id. The proxy writes a stream without an index; at the end the demo
 rewrites it with its footer (``rerun.chunk``), so ``RrdReader(path).store()`` opens it, and saves
 the blueprint beside it (``.rbl``). ``telemetry=False`` runs without rerun at all.
+
+Why the recording is bounded under ``--loop``. A looping demo never ends, and everything the
+services log (depth images, crops, robot states) used to go to the proxy's file, about 1.4 MB/s
+without bound. With ``loop`` the proxy saves nothing as it goes: it keeps the newest
+:data:`LOOP_RRD_LIMIT` of the stream in memory (``--server-memory-limit``; rerun drops the oldest
+data beyond it, as it does for late-joining viewers), and when the demo stops it downloads what the
+proxy holds into the .rrd (``RerunProxy.download``). The file is then at most about that limit (the
+last minutes of the run), the demo's memory stays bounded too, and a live viewer that connects
+late still gets the same window. A demo that ends by itself saves the whole run as before.
 """
 
 from __future__ import annotations
@@ -41,6 +50,8 @@ from handover.shared.health import HealthMonitor
 from handover.shared.settings import Settings
 from handover.shared.taxonomy import GRASP_CLASSES
 
+LOOP_RRD_LIMIT = "256MiB"
+"""What the proxy keeps of a looping demo's stream, hence the most its .rrd holds."""
 BUNDLED = BUNDLED_FEED
 """The recording shipped with the project (handover.shared.feed.BUNDLED_FEED)."""
 
@@ -79,19 +90,41 @@ def _port_free(port: int, host: str = "127.0.0.1") -> bool:
 
 
 class RerunProxy:
-    """``rerun --serve-grpc --save``: receives every service's stream, writes one file."""
+    """``rerun --serve-grpc``: receives every service's stream. Unbounded (``memory_limit=None``)
+    it saves the stream to ``raw`` as it comes (``--save``); bounded, it keeps the newest
+    ``memory_limit`` in memory and :meth:`download` writes that to ``raw`` at the end."""
 
-    def __init__(self, raw: Path, port: int):
+    def __init__(self, raw: Path, port: int, memory_limit: str | None = None):
         import rerun_cli
 
-        self.raw, self.port = raw, port
+        self.raw, self.port, self.memory_limit = raw, port, memory_limit
         self.url = f"rerun+http://127.0.0.1:{port}/proxy"
-        binary = Path(rerun_cli.__file__).parent / "rerun"
+        self.binary = Path(rerun_cli.__file__).parent / "rerun"
         raw.parent.mkdir(parents=True, exist_ok=True)
-        self.proc = subprocess.Popen(
-            [str(binary), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), "--save", str(raw)],
+        args = [str(self.binary), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)]
+        args += ["--save", str(raw)] if memory_limit is None else ["--server-memory-limit", memory_limit]
+        self.saver: subprocess.Popen | None = None
+        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def download(self, timeout: float = 60.0, settle_s: float = 1.0) -> None:
+        """Bounded proxy: connect a saver (``rerun <url> --save raw``) that receives what the proxy
+        holds, and wait until the file stops growing. :meth:`stop` then ends the stream and the
+        saver writes the file out. Call it after the services have stopped logging."""
+        if self.memory_limit is None or self.proc.poll() is not None:
+            return
+        self.raw.unlink(missing_ok=True)
+        self.saver = subprocess.Popen(
+            [str(self.binary), self.url, "--save", str(self.raw), "--bind", "127.0.0.1", "--port", str(free_port())],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )
+        deadline, last, since = time.monotonic() + timeout, -1, time.monotonic()
+        while time.monotonic() < deadline and self.saver.poll() is None:
+            size = self.raw.stat().st_size if self.raw.exists() else -1
+            if size != last:
+                last, since = size, time.monotonic()
+            elif size > 0 and time.monotonic() - since >= settle_s:
+                return
+            time.sleep(0.1)
 
     def ready(self, timeout: float = 15.0) -> bool:
         def listening() -> bool:
@@ -101,13 +134,21 @@ class RerunProxy:
         return wait_for(lambda: self.proc.poll() is None and listening(), timeout, 0.1)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+        """Stop the proxy (SIGINT: it closes its streams); a saver sees the end and writes out."""
+        for proc in (self.proc, self.saver):
+            if proc is None:
+                continue
+            if proc is self.proc and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
             try:
-                self.proc.wait(timeout=3)
+                proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=3)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
 
 
 def finalize_rrd(raw: Path, out: Path, application_id: str, recording_id: str) -> Path:
@@ -164,6 +205,8 @@ def run_demo(
     env = {
         "HANDOVER_REPLAY__FILE": str(path),
         "HANDOVER_REPLAY__LOOP": "true" if loop else "false",
+        # the others take the replay's time base before their first stamp: one time line in rerun
+        "HANDOVER_REPLAY__CLOCK_WAIT_S": "5",
         "HANDOVER_REPLAY__START_DELAY_S": os.environ.get("HANDOVER_REPLAY__START_DELAY_S", "2.0"),
         # the first frames of a short recording must reach a classifier and an executive that are up
         "HANDOVER_REPLAY__AWAIT_SERVICES": '["classifier", "tasker", "robot_sim", "planner"]',
@@ -180,7 +223,7 @@ def run_demo(
         from handover.world.episodes import cache_dir
 
         rrd = (rrd or cache_dir() / "runs" / f"{rid}.rrd").resolve()
-        proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), free_port())
+        proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), free_port(), memory_limit=LOOP_RRD_LIMIT if loop else None)
         if not proxy.ready():
             raise RuntimeError("the rerun gRPC proxy did not start")
         env.update(HANDOVER_TELEMETRY__SINK="grpc", HANDOVER_TELEMETRY__URL=proxy.url, HANDOVER_TELEMETRY__RECORDING_ID=rid,
@@ -233,6 +276,7 @@ def run_demo(
         runner.join(timeout=20)
         if proxy is not None:
             time.sleep(0.5)  # the last batches
+            proxy.download()  # bounded (--loop): what the proxy holds; unbounded: nothing to do
             proxy.stop()
     summary["trials"] = trials
     summary["agreement"] = _agreement(truth, seen)

@@ -1,5 +1,8 @@
 """``handover up``: every service as its own OS process on loopback, restarted when it crashes.
 
+Which processes: ``SERVICES`` by default; ``franka`` in robot_sim's place, and the optional extras
+(``ros_bridge``, docs/ros2.md) beside them, only when named (``handover up --with ros_bridge``).
+
 Topology: a star. The launcher holds the bus router (:class:`handover.shared.access.Router`): it
 listens on ``tcp/127.0.0.1:<base_port + i>`` for each service *i*, admits only the users of the
 credentials file (generated on first use under the cache folder, mode 600) and enforces the ACL
@@ -159,8 +162,10 @@ class Launcher:
 
     def endpoint(self, name: str) -> str:
         """The router endpoint ``name`` joins: its own, or that of the service it stands in for
-        (franka takes robot_sim's port, so the router listens on the same ports either way)."""
-        return self.endpoints[STANDS_IN_FOR.get(name, name)]
+        (franka takes robot_sim's port, so the router listens on the same ports either way); an
+        optional extra (ros_bridge) joins through the first service's port, which admits any number
+        of clients, so an extra adds no port to the layout."""
+        return self.endpoints.get(STANDS_IN_FOR.get(name, name)) or self.endpoints[SERVICES[0]]
 
     # -- lifecycle -----------------------------------------------------------------------------
 

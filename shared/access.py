@@ -22,7 +22,10 @@ The ACL is generated from the topic table (:data:`handover.shared.topics.TOPICS`
 ``publishers`` and ``askers``), never written by hand: deny by default; every user may
 subscribe to, query the liveliness of and receive anything of its cell; each user may put only
 on the topics that name it, its own heartbeat and its own liveliness token; only the planner
-may serve ``planner/plan``, only the tasker and the CLI may ask it.
+may serve ``planner/plan``, only the tasker and the CLI may ask it. The ROS 2 bridge
+(``ros_bridge``) puts nothing of the cell but its heartbeat: it may put only the rmw_zenoh keys of
+:data:`handover.shared.ros2.ROS_TOPICS` and declare only its own node's ROS 2 liveliness tokens,
+which every user may read (ROS 2 tools join as ``cli``).
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ from handover.shared.settings import BusSettings, Settings
 
 log = logging.getLogger("handover.access")
 
+ROS_BRIDGE = "ros_bridge"
+"""The bus user of services/ros_bridge: reads the cell, puts only its ROS 2 keys (handover.shared.ros2)."""
 USERS: tuple[str, ...] = (*topics.ALL_SERVICES, topics.CLI)
 """Every bus user: one per service (franka too, which stands in for robot_sim), and the command line."""
 
@@ -83,16 +88,29 @@ def grants(cell: str) -> dict[str, dict[str, list[str]]]:
                 grant(s, "put", t.key(cell))
     for s in topics.ALL_SERVICES:
         grant(s, "liveliness_token", topics.alive_key(cell, s))
+    from handover.shared import ros2  # the ROS 2 view's keys (lazy: only the ACL needs them)
+
+    for t in ros2.ROS_TOPICS:  # the bridge: its ROS 2 topics in any domain, its node's tokens, nothing else
+        grant(ROS_BRIDGE, "put", t.key("*"))
+    grant(ROS_BRIDGE, "liveliness_token", ros2.token_keys(cell))
     return {u: {k: sorted(v) for k, v in kinds.items()} for u, kinds in out.items()}
+
+
+def ros_read_keys() -> list[str]:
+    """What every user may subscribe to and receive of the ROS 2 view: the bridge's topics in any
+    domain, and rmw_zenoh's discovery tokens (ROS 2 tools join as ``cli``; docs/ros2.md)."""
+    from handover.shared import ros2
+
+    return [*(t.key("*") for t in ros2.ROS_TOPICS), f"{ros2.ADMIN_SPACE}/**"]
 
 
 def acl(cell: str) -> dict:
     """The ``access_control`` section of the router's Zenoh configuration for ``cell``."""
-    everything = f"{topics.ROOT}/{cell}/**"
+    everything = [f"{topics.ROOT}/{cell}/**", *ros_read_keys()]
     rules = [
-        {"id": "read", "messages": list(_READ), "flows": ["ingress"], "permission": "allow", "key_exprs": [everything]},
+        {"id": "read", "messages": list(_READ), "flows": ["ingress"], "permission": "allow", "key_exprs": everything},
         # what the router forwards to a user: only what some user was allowed to send in
-        {"id": "deliver", "messages": list(_ALL), "flows": ["egress"], "permission": "allow", "key_exprs": [everything]},
+        {"id": "deliver", "messages": list(_ALL), "flows": ["egress"], "permission": "allow", "key_exprs": everything},
     ]
     subjects = [{"id": "users", "usernames": list(USERS)}]
     policies = [{"id": "everyone", "rules": ["read", "deliver"], "subjects": ["users"]}]

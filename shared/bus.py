@@ -5,7 +5,9 @@ Every payload goes through :mod:`handover.shared.codec`; every topic is bound to
 message matches it. A received payload that does not decode or validate is counted per message
 kind and per reason code (the codec raises nothing but :class:`~handover.shared.codec.DecodeError`,
 whatever the bytes), logged with the reason, and dropped: a service never dies of bad input.
-An exception raised by a subscriber's callback is counted and logged the same way. Logging is
+An exception raised by a subscriber's callback is counted and logged the same way. Every sample
+it sends names its Zenoh encoding (:func:`~handover.shared.codec.zenoh_encoding`:
+``application/octet-stream;handover/<Type>/v<version>``), for tools; decoding never depends on it. Logging is
 rate-limited per kind of failure (:class:`Counters`): a flood of bad payloads costs a few log
 lines, not a line -- or a traceback -- per payload.
 
@@ -27,7 +29,7 @@ from typing import Any
 import zenoh
 
 from handover.shared import access, topics
-from handover.shared.codec import DecodeError, decode, encode
+from handover.shared.codec import ENCODING_MIME, DecodeError, decode, encode, zenoh_encoding
 from handover.shared.messages import Message
 from handover.shared.settings import BusSettings, Settings
 
@@ -177,15 +179,19 @@ class Bus:
             with self._lock:
                 pub = self._publishers.get(key)
                 if pub is None:
-                    pub = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                    pub = self._session.declare_publisher(key, encoding=zenoh.Encoding(zenoh_encoding(topic.type.__name__)),
+                                                          congestion_control=zenoh.CongestionControl.BLOCK)
                     self._publishers[key] = pub
         pub.put(encode(msg))
         self.counters.sent()
 
-    def put_raw(self, key: str, payload: bytes) -> None:
-        """Put bytes on a key as they are (tests use it to send malformed payloads; it blocks
-        rather than drops under congestion, so every one of them arrives)."""
-        self._session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    def put_raw(self, key: str, payload: bytes, encoding: str = ENCODING_MIME, attachment: bytes | None = None,
+                block: bool = True) -> None:
+        """Put bytes on a key as they are, with the Zenoh ``encoding`` named (tests use it to send
+        malformed payloads, the ROS 2 bridge its CDR samples with rmw_zenoh's ``attachment``). With
+        ``block`` it blocks rather than drops under congestion, so every one of them arrives."""
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        self._session.put(key, payload, encoding=zenoh.Encoding(encoding), attachment=attachment, congestion_control=cc)
 
     def subscribe(self, topic: topics.Topic, callback: Callable[[Any], None], service: str | None = None) -> None:
         """Call ``callback(msg)`` for each valid message on ``topic``; bad ones are counted."""
@@ -221,7 +227,8 @@ class Bus:
             raise TypeError(f"{topic.name} is not a queryable")
         if not isinstance(request, topic.type):
             raise TypeError(f"{topic.name} takes {topic.type.__name__}, not {type(request).__name__}")
-        replies = self._session.get(topic.key(self.cell), payload=encode(request), timeout=timeout)
+        replies = self._session.get(topic.key(self.cell), payload=encode(request), timeout=timeout,
+                                    encoding=zenoh.Encoding(zenoh_encoding(topic.type.__name__)))
         self.counters.sent()
         for reply in replies:
             if reply.ok is not None:
@@ -244,21 +251,21 @@ class Bus:
                 request = decode(payload.to_bytes() if payload is not None else b"", topic.type)
             except DecodeError as exc:
                 self.counters.error(kind, str(exc), code=exc.code)
-                query.reply_err(f"bad request: {exc}")
+                query.reply_err(f"bad request: {exc}", encoding=zenoh.Encoding.TEXT_PLAIN)
                 return
             self.counters.received()
             try:
                 reply = handler(request)
             except ValueError as exc:
                 self.counters.error(f"{kind} handler", str(exc), decode_error=False)
-                query.reply_err(f"bad request: {exc}")
+                query.reply_err(f"bad request: {exc}", encoding=zenoh.Encoding.TEXT_PLAIN)
                 return
             except Exception as exc:
                 self.counters.error(f"{kind} handler", f"{type(exc).__name__}: {exc}", decode_error=False,
                                     code=type(exc).__name__, exc=exc)
-                query.reply_err(f"internal error: {type(exc).__name__}: {exc}")
+                query.reply_err(f"internal error: {type(exc).__name__}: {exc}", encoding=zenoh.Encoding.TEXT_PLAIN)
                 return
-            query.reply(query.key_expr, encode(reply))
+            query.reply(query.key_expr, encode(reply), encoding=zenoh.Encoding(zenoh_encoding(type(reply).__name__)))
             self.counters.sent()
 
         self._keep.append(self._session.declare_queryable(topic.key(self.cell), on_query))
@@ -268,6 +275,16 @@ class Bus:
     def declare_alive(self) -> None:
         """Declare this service's liveliness token; it vanishes when the session ends."""
         self._keep.append(self._session.liveliness().declare_token(topics.alive_key(self.cell, self.service)))
+
+    def declare_token(self, key: str) -> None:
+        """Declare a liveliness token on ``key`` (the ROS 2 bridge's discovery tokens); it vanishes
+        with the session."""
+        self._keep.append(self._session.liveliness().declare_token(key))
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id (rmw_zenoh puts it in a node's liveliness tokens)."""
+        return str(self._session.info.zid())
 
     def watch_alive(self, callback: Callable[[str, bool], None]) -> None:
         """Call ``callback(service, alive)`` as tokens appear and vanish (present ones first)."""

@@ -6,9 +6,12 @@ slower to decode than its raw buffer. So a message is encoded as
     b"HOVR" | u16 schema version | u16 flags (0) | u32 header length | header JSON | buffers
 
 where the header holds the message type, the schema version, the model's fields with every
-array replaced by ``{"$nd": i}``, and for array ``i`` its dtype, shape, offset and size. Each
-buffer starts on an 8-byte boundary so ``np.frombuffer`` gives an aligned view: decoding never
-copies array data (the arrays come back read-only, backed by the payload).
+array replaced by ``{"$nd": i}``, and for array ``i`` its dtype, shape, offset and size. The
+offsets count from the start of the buffer area (``12 + header length`` rounded up to a multiple
+of 8), not from the payload's start; docs/ros2.md gives the layout byte by byte. Each buffer
+starts on an 8-byte boundary so ``np.frombuffer`` gives an aligned view: decoding never copies
+array data (the arrays come back read-only, backed by the payload). Every sample carries the Zenoh
+encoding :func:`zenoh_encoding` names; decoding never reads it.
 
 A payload that does not decode raises :class:`DecodeError`, which names the message type, the
 field (dotted path), the reason and a reason ``code`` from :data:`REASONS`; the bus counts and
@@ -49,6 +52,21 @@ SCHEMA_VERSION = 1
 
 MAGIC = b"HOVR"
 _PREFIX = struct.Struct("<4sHHI")
+
+ENCODING_MIME = "application/octet-stream"
+"""The Zenoh encoding of every payload of this codec: binary, with :func:`zenoh_encoding`'s schema."""
+CDR_MIME = "application/cdr"
+"""The Zenoh encoding of the ROS 2 messages the bridge republishes (schema: the ROS 2 type)."""
+
+
+def zenoh_encoding(type_name: str) -> str:
+    """The Zenoh encoding a sample of message ``type_name`` carries:
+    ``application/octet-stream;handover/<Type>/v<schema version>``. It names the payload for tools
+    (zenoh-cli, a recorder); decoding never reads it, so a sample without it still decodes."""
+    return f"{ENCODING_MIME};{ENCODING_SCHEMA_PREFIX}{type_name}/v{SCHEMA_VERSION}"
+
+
+ENCODING_SCHEMA_PREFIX = "handover/"
 _ALIGN = 8
 _ALLOWED_KINDS = "biuf"  # bool, signed, unsigned, float: no objects, no strings on the wire
 

@@ -7,8 +7,15 @@ main thread. The runner owns what is the same everywhere:
 - the bus session and the liveliness token ``handover/<cell>/alive/<service>``;
 - a :class:`~handover.shared.messages.ServiceStatus` heartbeat every ``heartbeat_s`` (uptime, traffic,
   decode errors per kind, the last error, plus the service's own ``detail`` figures);
-- SIGTERM and SIGINT: the stop event is set, the loop returns, the session closes, the process
-  exits 0 well within 2 s.
+- SIGTERM and SIGINT: the stop event is set, the loop returns, the process's telemetry ends its
+  stream (flushed, disconnected: a live viewer sees the stream end, not a broken connection), the
+  session closes, the process exits 0 well within 2 s;
+- the process's clock (:mod:`handover.shared.clock`, ``ctx.clock``): every service stamps in one
+  time base, wall time live and the recording's time while camera_replay replays, because every
+  service but camera_replay follows camera_replay's heartbeat (and, when the run starts the
+  replay with it, waits up to ``replay.clock_wait_s`` at start for the first one). Heartbeats
+  say which base they are in (``detail.clock``: ``wall`` or ``recording``) and how many times it
+  stepped (``clock_steps``).
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import numpy as np
 
 from handover.shared import topics
 from handover.shared.bus import Bus
+from handover.shared.clock import RATE_KEY, SOURCE, Clock, process_clock
 from handover.shared.cpu import one_blas_thread
 from handover.shared.messages import ServiceStatus
 from handover.shared.settings import Settings, load_settings, settings_errors, unknown_settings
@@ -48,6 +56,8 @@ class ServiceContext:
     bus: Bus
     stop: threading.Event
     started: float = field(default_factory=time.monotonic)
+    clock: Clock = field(default_factory=process_clock)
+    """The time base this service stamps what it publishes in (handover.shared.clock)."""
     state: str = "running"
     detail: dict[str, float | int | str | None] = field(default_factory=dict)
     """Service-specific figures published in every heartbeat (latency percentiles, position)."""
@@ -59,8 +69,9 @@ class ServiceContext:
         detail = dict(self.detail)
         if self.detail_fn is not None:
             detail.update(self.detail_fn())
+        detail.update({"clock": self.clock.source, RATE_KEY: self.clock.rate, "clock_steps": self.clock.steps})
         return ServiceStatus(
-            stamp_ns=time.time_ns(),
+            stamp_ns=self.clock.now_ns(),
             cell=self.settings.cell,
             service=self.name,
             pid=os.getpid(),
@@ -120,6 +131,14 @@ def run_service(name: str, settings: Settings, setup: Setup | None = None) -> in
     bus = Bus(settings, name)
     ctx = ServiceContext(name=name, settings=settings, bus=bus, stop=stop)
     try:
+        if name != SOURCE:  # one time base: follow the camera's clock while it replays
+            heard = threading.Event()
+            bus.subscribe(topics.STATUS, _follower(ctx, heard), service=SOURCE)
+            wait_s = settings.replay.clock_wait_s
+            if wait_s > 0 and not heard.wait(wait_s):
+                # the replay starts with us: take its time base before the first stamp (a wall-time
+                # start would put a run's first second years away on rerun's timeline)
+                log.warning("no heartbeat from %s in %.1f s: stamping wall time until one comes", SOURCE, wait_s)
         loop = setup(ctx) if setup else None
         bus.declare_alive()
         beat = threading.Thread(target=_heartbeat, args=(ctx,), name=f"{name}-heartbeat", daemon=True)
@@ -131,9 +150,21 @@ def run_service(name: str, settings: Settings, setup: Setup | None = None) -> in
         beat.join(timeout=1.0)
     finally:
         stop.set()
+        from handover.shared.telemetry import close_all
+
+        close_all()  # before the process ends: a stream cut by exit is an h2 protocol error at the viewer
         bus.close()
     log.info("%s stopped", name)
     return 0
+
+
+def _follower(ctx: ServiceContext, heard: threading.Event) -> Callable:
+    def on_status(status: ServiceStatus) -> None:
+        if ctx.clock.follow(status):
+            log.info("time base is now %s's %s time (%d steps)", SOURCE, ctx.clock.source, ctx.clock.steps)
+        heard.set()
+
+    return on_status
 
 
 def _heartbeat(ctx: ServiceContext) -> None:

@@ -103,6 +103,8 @@ class TelemetrySettings(Section):
     recording_id: str | None = Field(default=None, description="shared by every process of one run; default handover-<cell>")
     viewer_url: str | None = Field(default=None, description="a web viewer for this recording, linked from the panel")
     crop_rate_hz: float = Field(default=10.0, gt=0, le=120, description="most hand crops logged per second and hand")
+    depth_rate_hz: float = Field(default=2.0, gt=0, le=30,
+                                 description="most depth images logged per second (camera_replay; 737 kB each at 640x576)")
 
 
 class ReplaySettings(Section):
@@ -122,6 +124,12 @@ class ReplaySettings(Section):
     )
     await_timeout_s: float = Field(default=30.0, gt=0, le=600)
     poll_s: float = Field(default=0.5, gt=0, le=10, description="how often to look for a new version of file")
+    clock_wait_s: float = Field(
+        default=0.0, ge=0, le=30,
+        description="every other service waits this long at start for camera_replay's first heartbeat, so that its first "
+        "stamps are in the recording's time (handover.shared.clock); for runs that start the replay with the others, "
+        "as the demo does (0: do not wait)",
+    )
 
 
 class LauncherSettings(Section):
@@ -276,6 +284,11 @@ class TaskerSettings(Section):
         "put it is missed, and the fingers do not sweep on through the person's fingers (the block's measured width errs "
         "by 4 mm at the median, 16 mm at p90 on unseen subjects); 0.08: close fully",
     )
+    reclose_m: float = Field(
+        default=0.0, ge=0, le=0.08,
+        description="a guarded close that stopped on nothing while perception still puts the block between the fingers "
+        "closes on to this width: the block is narrower than measured (docs/bench.md: what session 26 changed); 0.08: never",
+    )
     open_m: float = Field(default=0.075, gt=0, le=0.08, description="a gripper wider than this is open")
     gripper_speed_m_s: float = Field(default=0.1, gt=0, le=0.2)
     home_after_s: float = Field(default=3.0, gt=0, le=600, description="waiting this long away from home (perception fresh): go home")
@@ -370,6 +383,16 @@ class FrankaSettings(Section):
     )
 
 
+class RosBridgeSettings(Section):
+    """ros_bridge: the cell as ROS 2 topics (rmw_zenoh) and on a Foxglove WebSocket (see
+    services/ros_bridge and docs/ros2.md)."""
+
+    domain_id: int = Field(default=0, ge=0, le=232, description="the ROS_DOMAIN_ID the topics appear in (one per cell)")
+    robot_rate_hz: float = Field(default=30.0, gt=0, le=1000, description="most /joint_states and /tf per second (the arm reports at 100 Hz or more)")
+    foxglove_port: int = Field(default=0, ge=0, le=65535, description="the Foxglove WebSocket server's port (0: no server; 8765 is Foxglove's usual)")
+    foxglove_host: str = Field(default="127.0.0.1", description="the address the Foxglove server listens on (0.0.0.0 in a container)")
+
+
 class Settings(BaseSettings):
     """Every setting of every handover process."""
 
@@ -392,6 +415,7 @@ class Settings(BaseSettings):
     tasker: TaskerSettings = Field(default_factory=TaskerSettings)
     robot_sim: RobotSimSettings = Field(default_factory=RobotSimSettings)
     franka: FrankaSettings = Field(default_factory=FrankaSettings)
+    ros_bridge: RosBridgeSettings = Field(default_factory=RosBridgeSettings)
 
     def cache_root(self) -> Path:
         """Where generated and kept files go: ``cache_dir`` when set, else

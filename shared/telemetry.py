@@ -32,11 +32,33 @@ Entities (all 3-D ones in the robot base frame ``panda_link0``, z up):
 - ``metrics/latency/<name>``: latencies (ms); ``metrics/probabilities/<side>``: the seven
   class probabilities as named series; ``metrics/<name>``: other figures.
 
+- ``world/camera``: the depth camera's pose (``panda_link0`` -> ``depth_camera_link``, a named
+  transform) and, under it, ``world/camera/depth``: the pinhole model (intrinsics, resolution,
+  optical axes RDF) and the depth image in metres (``meter`` = 1000 mm), at most
+  ``depth_rate_hz`` frames a second (a 640x576 frame is 737 kB uncompressed);
+  ``world/body/<id>``: every tracked body of the feed, its joints as points and its bones (the
+  Azure Kinect Body Tracking SDK's joint hierarchy, :data:`BONES`) as line strips, in the camera
+  frame. camera_replay logs these, as it publishes them (:meth:`Telemetry.feed`).
+
 Work happens on one telemetry thread per process (a FIFO of at most QUEUE_DEPTH jobs; when it
 falls behind, new jobs are dropped and counted): a service's loop only enqueues.
 
 Time: every entry is stamped on the ``stamp`` time line with the message's own ``stamp_ns``
-(the time the data describes), next to rerun's own ``log_time``.
+(the time the data describes), next to rerun's own ``log_time``. Entries without a message (an
+event) take the process's clock (:mod:`handover.shared.clock`). Every service stamps in that one
+base, so the ``stamp`` timeline is one time line: the recording's time while a feed is replayed,
+wall time live, and the panel shows the same instants (written in UTC with the zone named; rerun's
+viewer writes the axis in the zone its settings choose).
+
+Ending cleanly. :meth:`Telemetry.close` (the runner calls :func:`close_all` when a service stops)
+logs what is queued within a deadline, drops the rest, flushes and disconnects: a live viewer
+sees the stream end. A process that exits with a stream still open (killed after a slow stop,
+say) leaves the proxy with ``h2 protocol error: error reading a body from connection``.
+
+Bounded under ``--loop``. ``handover demo --loop`` runs forever, so its proxy keeps the newest
+``handover.demo.LOOP_RRD_LIMIT`` (256 MiB) of data in memory instead of saving everything
+(``rerun --serve-grpc --server-memory-limit``; the static data, such as the robot's URDF, stays),
+and the run's .rrd is what the proxy still holds when the demo stops (see :mod:`handover.demo`).
 """
 
 from __future__ import annotations
@@ -52,6 +74,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from handover.shared.clock import Clock, process_clock
 from handover.shared.taxonomy import GRASP_CLASSES
 
 if TYPE_CHECKING:  # rerun is imported only by an enabled Telemetry
@@ -77,6 +100,31 @@ QUEUE_DEPTH = 64
 ROBOT_RATE_HZ = 30.0
 """Robot states drawn per second (the display's rate, not the driver's)."""
 TIMELINE = "stamp"
+CAMERA_FRAME = "depth_camera_link"
+IMAGE_FRAME = "depth_camera_link/image"
+"""The depth image's 2-D frame: the pinhole model maps it from CAMERA_FRAME."""
+CLOSE_S = 1.0
+"""How long a closing Telemetry keeps logging what is queued before it drops the rest (the
+runner promises a stop within 2 s)."""
+FLUSH_S = 0.5
+"""How long a closing Telemetry waits for its sink to take what was logged. Before, a close could
+wait 5 s for the queue and forever for the flush, and the launcher kills a service still up 3 s
+after SIGTERM: a killed process leaves a live stream cut mid-message."""
+BODY_RATE_HZ = 30.0
+"""Body frames drawn per second (the Kinect's rate)."""
+
+BONES: tuple[tuple[str, str], ...] = (
+    ("PELVIS", "SPINE_NAVEL"), ("SPINE_NAVEL", "SPINE_CHEST"), ("SPINE_CHEST", "NECK"), ("NECK", "HEAD"),
+    ("HEAD", "NOSE"), ("HEAD", "EYE_LEFT"), ("HEAD", "EAR_LEFT"), ("HEAD", "EYE_RIGHT"), ("HEAD", "EAR_RIGHT"),
+    ("SPINE_CHEST", "CLAVICLE_LEFT"), ("CLAVICLE_LEFT", "SHOULDER_LEFT"), ("SHOULDER_LEFT", "ELBOW_LEFT"),
+    ("ELBOW_LEFT", "WRIST_LEFT"), ("WRIST_LEFT", "HAND_LEFT"), ("HAND_LEFT", "HANDTIP_LEFT"), ("WRIST_LEFT", "THUMB_LEFT"),
+    ("SPINE_CHEST", "CLAVICLE_RIGHT"), ("CLAVICLE_RIGHT", "SHOULDER_RIGHT"), ("SHOULDER_RIGHT", "ELBOW_RIGHT"),
+    ("ELBOW_RIGHT", "WRIST_RIGHT"), ("WRIST_RIGHT", "HAND_RIGHT"), ("HAND_RIGHT", "HANDTIP_RIGHT"), ("WRIST_RIGHT", "THUMB_RIGHT"),
+    ("PELVIS", "HIP_LEFT"), ("HIP_LEFT", "KNEE_LEFT"), ("KNEE_LEFT", "ANKLE_LEFT"), ("ANKLE_LEFT", "FOOT_LEFT"),
+    ("PELVIS", "HIP_RIGHT"), ("HIP_RIGHT", "KNEE_RIGHT"), ("KNEE_RIGHT", "ANKLE_RIGHT"), ("ANKLE_RIGHT", "FOOT_RIGHT"),
+)  # fmt: skip
+"""The skeleton as (parent, child) joints: the Azure Kinect Body Tracking SDK's joint hierarchy
+(31 bones for 32 joints; every joint but the pelvis has one parent)."""
 
 CLASS_COLORS: dict[str, str] = {
     "on-open-palm": "#4e79a7",
@@ -112,13 +160,15 @@ def recording_id(settings: Settings) -> str:
 
 
 def blueprint():
-    """The layout: the 3-D scene left; probabilities, latencies and the operator log right."""
+    """The layout: the 3-D scene left; the depth image, probabilities, latencies and the operator
+    log right."""
     import rerun.blueprint as rrb
 
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="workcell", origin="/"),
             rrb.Vertical(
+                rrb.Spatial2DView(name="depth", origin="/world/camera/depth"),
                 rrb.TimeSeriesView(name="class probabilities", origin="/metrics/probabilities"),
                 rrb.TimeSeriesView(name="latency (ms)", origin="/metrics/latency"),
                 rrb.TextLogView(name="operator", origin="/operator"),
@@ -134,10 +184,20 @@ def blueprint():
 class Telemetry:
     """One process's telemetry. Disabled (``rec is None``): every method returns at once."""
 
-    def __init__(self, service: str, rec: Any = None, settings: TelemetrySettings | None = None):
+    def __init__(self, service: str, rec: Any = None, settings: TelemetrySettings | None = None, clock: Clock | None = None):
         self.service = service
         self.rec = rec
+        """The recording stream while open (None: disabled or closed, every method returns at once)."""
+        self._sink = rec
+        """The stream the telemetry thread logs into (kept while a close drains the queue)."""
         self.settings = settings
+        self.clock = clock or process_clock()
+        """Stamps entries that carry no message of their own (events) in the run's one time base."""
+        self._last_depth = -1e9
+        self._last_body = -1e9
+        self._camera: tuple | None = None
+        self._bodies_shown: set[int] = set()
+        self._closing_by: float | None = None
         self._lock = threading.Lock()
         self._last_crop: dict[str, float] = {}
         self._last_operator: str | None = None
@@ -153,6 +213,8 @@ class Telemetry:
             self._jobs = queue.Queue(maxsize=QUEUE_DEPTH)
             self._worker = threading.Thread(target=self._drain, name=f"{service}-telemetry", daemon=True)
             self._worker.start()
+            with _open_lock:
+                _open.append(self)
 
     @property
     def enabled(self) -> bool:
@@ -161,7 +223,8 @@ class Telemetry:
     # -- plumbing -----------------------------------------------------------------------------
 
     def _at(self, stamp_ns: int | None) -> None:
-        self.rec.set_time(TIMELINE, timestamp=(time.time_ns() if stamp_ns is None else stamp_ns) * 1e-9)
+        ns = self.clock.now_ns() if stamp_ns is None else stamp_ns
+        self._sink.set_time(TIMELINE, timestamp=np.datetime64(int(ns), "ns"))  # exact: a float of seconds rounds to 240 ns
 
     def _in_base(self, path: str) -> None:
         """Place an entity in the robot base frame (once per entity), where the URDF's root is."""
@@ -169,18 +232,20 @@ class Telemetry:
             return
         import rerun as rr
 
-        self.rec.log(path, rr.CoordinateFrame(BASE_FRAME), static=True)
+        self._sink.log(path, rr.CoordinateFrame(BASE_FRAME), static=True)
         self._frames_done.add(path)
 
     def _log3d(self, path: str, archetype) -> None:
         self._in_base(path)
-        self.rec.log(path, archetype)
+        self._sink.log(path, archetype)
 
     def _drain(self) -> None:
         while True:
             job = self._jobs.get()
             if job is None:
                 return
+            if self._closing_by is not None and time.monotonic() > self._closing_by:
+                continue  # closing and out of time: drop what is left, up to the end marker
             self._guard(*job)
 
     def _submit(self, what: str, fn, *args) -> None:
@@ -213,7 +278,7 @@ class Telemetry:
         import rerun as rr
 
         self._at(stamp_ns)
-        self.rec.log(f"metrics/{name}", rr.Scalars([float(value)]))
+        self._sink.log(f"metrics/{name}", rr.Scalars([float(value)]))
 
     def latency(self, name: str, ms: float | None, stamp_ns: int | None = None) -> None:
         self.scalar(f"latency/{name}", ms, stamp_ns)
@@ -228,7 +293,7 @@ class Telemetry:
         import rerun as rr
 
         self._at(stamp_ns)
-        self.rec.log(path, rr.TextLog(text, level=level))
+        self._sink.log(path, rr.TextLog(text, level=level))
 
     # -- perception -----------------------------------------------------------------------------
 
@@ -253,16 +318,16 @@ class Telemetry:
         bodies = {b.body_id: b for b in (body.bodies if body is not None else [])}
         latency = next((e.latency_ms for e in estimates if e.latency_ms is not None), None)
         if latency is not None:
-            self.rec.log("metrics/latency/classifier_ms", rr.Scalars([latency]))
+            self._sink.log("metrics/latency/classifier_ms", rr.Scalars([latency]))
         now = time.monotonic()
         for e in estimates:
             base = f"world/hand/{e.side}"
             if e.status == "ok" and e.probabilities is not None:
                 path = f"metrics/probabilities/{e.side}"
                 if path not in self._frames_done:  # name and colour the seven series once
-                    self.rec.log(path, rr.SeriesLines(names=list(GRASP_CLASSES), colors=[rgb(CLASS_COLORS[c]) for c in GRASP_CLASSES]), static=True)
+                    self._sink.log(path, rr.SeriesLines(names=list(GRASP_CLASSES), colors=[rgb(CLASS_COLORS[c]) for c in GRASP_CLASSES]), static=True)
                     self._frames_done.add(path)
-                self.rec.log(path, rr.Scalars(e.probabilities))
+                self._sink.log(path, rr.Scalars(e.probabilities))
             b = bodies.get(e.body_id)
             if b is None:
                 continue
@@ -285,6 +350,75 @@ class Telemetry:
             self._log3d(f"{base}/label", rr.Points3D([joints_base[1] + (0.0, 0.0, 0.18)], radii=0.001, colors=[color],
                                                      labels=[f"{e.label} {max(e.probabilities):.2f}"], show_labels=True))
 
+    # -- the feed -------------------------------------------------------------------------------
+
+    def feed(self, msg) -> None:
+        """One message of the camera feed, as camera_replay publishes it: a CameraInfo sets the
+        camera's pose and pinhole model (logged when they change), a DepthFrame is drawn as a depth
+        image at most ``depth_rate_hz`` times a second, a BodyFrame's bodies as joints and bones."""
+        if self.rec is None:
+            return
+        kind = type(msg).__name__
+        now = time.monotonic()
+        if kind == "CameraInfo":
+            key = (msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy, msg.base_from_camera.position,
+                   msg.base_from_camera.orientation, msg.parent_frame)
+            if key != self._camera:
+                self._camera = key
+                self._submit("camera", self._camera_model, msg)
+        elif kind == "DepthFrame":
+            if self._camera is not None and now - self._last_depth >= 1.0 / self.settings.depth_rate_hz:
+                self._last_depth = now
+                self._submit("depth", self._depth, msg)
+        elif kind == "BodyFrame":
+            if now - self._last_body >= 1.0 / BODY_RATE_HZ:
+                self._last_body = now
+                self._submit("body", self._body, msg)
+
+    def _camera_model(self, info):
+        import rerun as rr
+
+        self._at(info.stamp_ns)
+        p, q = info.base_from_camera.position, info.base_from_camera.orientation
+        self._sink.log("world/camera", rr.Transform3D(translation=p, quaternion=q, parent_frame=info.parent_frame,
+                                                    child_frame=CAMERA_FRAME))
+        K = [[info.fx, 0.0, info.cx], [0.0, info.fy, info.cy], [0.0, 0.0, 1.0]]
+        self._sink.log("world/camera/depth", rr.Pinhole(image_from_camera=K, resolution=[info.width, info.height],
+                                                      camera_xyz=rr.ViewCoordinates.RDF, parent_frame=CAMERA_FRAME,
+                                                      child_frame=IMAGE_FRAME, image_plane_distance=0.3))
+        if "world/camera/depth" not in self._frames_done:
+            self._sink.log("world/camera/depth", rr.CoordinateFrame(IMAGE_FRAME), static=True)
+            self._frames_done.add("world/camera/depth")
+
+    def _depth(self, frame):
+        import rerun as rr
+
+        self._at(frame.stamp_ns)
+        self._sink.log("world/camera/depth", rr.DepthImage(frame.depth, meter=1000.0, colormap="turbo"))
+
+    def _body(self, body):
+        import rerun as rr
+
+        from handover.shared.body import Joint
+
+        self._at(body.stamp_ns)
+        seen = set()
+        pairs = [(int(Joint[a]), int(Joint[b])) for a, b in BONES]
+        for b in body.bodies:
+            path = f"world/body/{b.body_id}"
+            if path not in self._frames_done:  # bodies are in the camera frame
+                self._sink.log(path, rr.CoordinateFrame(CAMERA_FRAME), static=True)
+                self._frames_done.add(path)
+            pos = np.asarray(b.positions, dtype=np.float32)
+            tracked = np.asarray(b.confidence) > 0  # 0: out of view, the SDK's position is a guess
+            bones = [pos[[i, j]] for i, j in pairs if tracked[i] and tracked[j]]
+            self._sink.log(path, rr.Points3D(pos[tracked], radii=0.012, colors=[(230, 230, 230)]),
+                         rr.LineStrips3D(bones, radii=0.006, colors=[(120, 200, 255)]))
+            seen.add(b.body_id)
+        for gone in self._bodies_shown - seen:  # a body that left the view is cleared, not frozen
+            self._sink.log(f"world/body/{gone}", rr.Clear(recursive=False))
+        self._bodies_shown = seen
+
     # -- planning -------------------------------------------------------------------------------
 
     def planned(self, request: PlanRequest, result: PlanResult, cone_deg: float | None = None) -> None:
@@ -302,14 +436,14 @@ class Telemetry:
         from handover.shared.geometry import pose_matrix
 
         self._at(result.stamp_ns)
-        self.rec.log("metrics/latency/planner_ms", rr.Scalars([result.planning_time_s * 1e3]))
-        self.rec.log("events", rr.TextLog(
+        self._sink.log("metrics/latency/planner_ms", rr.Scalars([result.planning_time_s * 1e3]))
+        self._sink.log("events", rr.TextLog(
             f"[planner] {request.kind} {request.request_id}: " + ("ok" if result.ok else f"failed: {result.error}"),
             level="INFO" if result.ok else "WARN"))
         paths = []
         for traj, name in ((result.trajectory, "trajectory"), (result.approach, "approach")):
             if traj is None or len(traj.times) == 0:
-                self.rec.log(f"world/plan/{name}", rr.Clear(recursive=False))
+                self._sink.log(f"world/plan/{name}", rr.Clear(recursive=False))
                 continue
             step = max(1, len(traj.positions) // 200)
             tcp = np.array([panda.tcp_pose(q)[:3, 3] for q in traj.positions[::step]] + [panda.tcp_pose(traj.positions[-1])[:3, 3]])
@@ -353,7 +487,7 @@ class Telemetry:
         if share not in current.split(os.pathsep):
             os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(p for p in (share, current) if p)
         self._urdf = UrdfTree.from_file_path(root / "urdf" / "panda.urdf", entity_path_prefix="robot")
-        self._urdf.log_urdf_to_recording(self.rec)
+        self._urdf.log_urdf_to_recording(self._sink)
 
     def robot_state(self, state: RobotState) -> None:
         """The arm at ``state.q`` and the fingers at half the gripper width each."""
@@ -375,8 +509,8 @@ class Telemetry:
         values["panda_finger_joint1"] = values["panda_finger_joint2"] = state.gripper_width / 2
         for joint in self._urdf.joints():
             if joint.name in values:
-                self.rec.log("robot/joint_transforms", joint.compute_transform(values[joint.name], clamp=True))
-        self.rec.log("metrics/robot/gripper_width_m", rr.Scalars([state.gripper_width]))
+                self._sink.log("robot/joint_transforms", joint.compute_transform(values[joint.name], clamp=True))
+        self._sink.log("metrics/robot/gripper_width_m", rr.Scalars([state.gripper_width]))
 
     def operator(self, state: TaskerState) -> None:
         """The executive's operator, one log line per change (with the predicates that hold), and
@@ -406,18 +540,38 @@ class Telemetry:
 
     # -- lifecycle ------------------------------------------------------------------------------
 
-    def close(self, timeout: float = 5.0) -> None:
-        """Log what is queued, flush and end the stream (the file sink writes its footer here)."""
-        if self.rec is None:
-            return
-        self._jobs.put(None)
+    def close(self, timeout: float = CLOSE_S) -> None:
+        """Log what is queued for at most ``timeout`` s (then drop the rest), flush and end the
+        stream: the file sink writes its footer, a gRPC sink closes its stream, so a live viewer
+        sees the end of the stream rather than a broken connection. Safe to call twice."""
+        with self._lock:
+            if self.rec is None:
+                return
+            rec, self.rec = self.rec, None  # new log calls return at once from here on
+        self._closing_by = time.monotonic() + timeout
+        self._jobs.put(None)  # blocks only while the queue is full; the worker drains it
         self._worker.join(timeout)
-        rec, self.rec = self.rec, None
         try:
-            rec.flush()
+            rec.flush(timeout_sec=FLUSH_S)
             rec.disconnect()
         except Exception as exc:
             log.warning("closing telemetry: %s: %s", type(exc).__name__, exc)
+        with _open_lock:
+            if self in _open:
+                _open.remove(self)
+
+
+_open: list[Telemetry] = []
+_open_lock = threading.Lock()
+
+
+def close_all(timeout: float = CLOSE_S) -> None:
+    """End every open telemetry stream of this process (the runner calls it when a service
+    stops), each within ``timeout``."""
+    with _open_lock:
+        tels = list(_open)
+    for tel in tels:
+        tel.close(timeout)
 
 
 def approach_cone(apex_far: np.ndarray, tip: np.ndarray, half_angle: float, n: int = 16) -> list[np.ndarray]:
@@ -442,11 +596,12 @@ class TelemetryError(ValueError):
     """Telemetry is asked for but cannot run as configured; the message says why and what to do."""
 
 
-def open_telemetry(settings: Settings, service: str) -> Telemetry:
-    """This process's telemetry, per ``settings.telemetry``; off: a disabled one (no rerun)."""
+def open_telemetry(settings: Settings, service: str, clock: Clock | None = None) -> Telemetry:
+    """This process's telemetry, per ``settings.telemetry``; off: a disabled one (no rerun).
+    ``clock``: what stamps entries without a message (default: the process's clock)."""
     cfg = settings.telemetry
     if cfg.sink == "off":
-        return Telemetry(service)
+        return Telemetry(service, clock=clock)
     try:
         import rerun as rr
     except ImportError:  # the `telemetry` extra: a service image leaves it out unless built with it
@@ -464,7 +619,7 @@ def open_telemetry(settings: Settings, service: str) -> Telemetry:
         rec.save(path, default_blueprint=blueprint())
     elif cfg.sink == "spawn":
         rec.spawn(default_blueprint=blueprint())
-    tel = Telemetry(service, rec, cfg)
+    tel = Telemetry(service, rec, cfg, clock)
     atexit.register(tel.close)  # the file sink's footer, the proxy's last batch
     tel.event(f"{service} joined the recording ({cfg.sink})")
     log.info("telemetry: %s sink, recording %s", cfg.sink, recording_id(settings))

@@ -22,7 +22,10 @@ SERVICES: tuple[str, ...] = ("camera_replay", "classifier", "planner", "tasker",
 STANDS_IN_FOR: dict[str, str] = {"franka": "robot_sim"}
 """Processes that take one of SERVICES' place in some deployments, never beside it: franka drives
 a real Franka arm (or franky-sim) on robot_sim's messages. Nothing starts them unless asked."""
-ALL_SERVICES: tuple[str, ...] = (*SERVICES, *STANDS_IN_FOR)
+EXTRAS: tuple[str, ...] = ("ros_bridge",)
+"""Optional processes beside SERVICES that the system does not need: ros_bridge republishes the cell
+to ROS 2 tools and Foxglove (docs/ros2.md). Nothing starts them unless asked."""
+ALL_SERVICES: tuple[str, ...] = (*SERVICES, *STANDS_IN_FOR, *EXTRAS)
 """Every process that may join a cell: each has a bus user, a heartbeat and a liveliness token."""
 
 CLI = "cli"

@@ -115,6 +115,40 @@ def test_malformed_request_gets_an_error_reply(bus_pair, cell):
     assert b.counters.decode_errors["PlanRequest"] == 1
 
 
+def test_every_sample_names_its_encoding_and_decoding_needs_none(bus_pair, cell):
+    """Issue 15: samples, requests and replies say what they carry
+    (``application/octet-stream;handover/<Type>/v<version>``, error replies ``text/plain``), and a
+    payload without that encoding (an older sender) still decodes."""
+    a, b = bus_pair
+    enc = f"application/octet-stream;handover/{{}}/v{SCHEMA_VERSION}"
+    seen = {}
+    sub = a._session.declare_subscriber(topics.CONTROL.key(cell), lambda s: seen.setdefault("put", str(s.encoding)))
+
+    def answer(query):  # a queryable that replies without naming an encoding
+        seen["request"] = str(query.encoding)
+        query.reply(query.key_expr, encode(PlanResult(stamp_ns=1, request_id="r1", ok=True)))
+
+    raw = a._session.declare_queryable(topics.PLAN.key(cell), answer)
+    got = []
+    b.subscribe(topics.CONTROL, got.append)
+    _settle()
+    b.publish(topics.CONTROL, Control(stamp_ns=1, action="pause"))
+    assert b.query(topics.PLAN, _joint_request(), timeout=3).ok
+    assert wait_for(lambda: "put" in seen, 3)
+    sub.undeclare()
+    raw.undeclare()
+    assert seen == {"put": enc.format("Control"), "request": enc.format("PlanRequest")}
+
+    b.queryable(topics.PLAN, lambda req: PlanResult(stamp_ns=1, request_id=req.request_id, ok=True))
+    _settle()
+    replies = list(a._session.get(topics.PLAN.key(cell), payload=encode(_joint_request()), timeout=3))
+    assert str(replies[0].ok.encoding) == enc.format("PlanResult")
+    bad = list(a._session.get(topics.PLAN.key(cell), payload=b"junk", timeout=3))
+    assert str(bad[0].err.encoding) == "text/plain"
+    a.put_raw(topics.CONTROL.key(cell), encode(Control(stamp_ns=2, action="resume")), encoding="zenoh/bytes")
+    assert wait_for(lambda: len(got) == 2, 3) and got[1].action == "resume"
+
+
 def test_query_without_a_queryable_times_out_with_a_reason(bus_pair):
     a, _ = bus_pair
     with pytest.raises(BusError, match="no reply within"):

@@ -51,10 +51,56 @@ def test_demo_on_the_bundled_recording(tmp_path, cell, monkeypatch):
         "/metrics/latency/classifier_ms", "/metrics/latency/replay_lag_ms",        # classifier, camera_replay
         "/robot/joint_transforms", "/tf_static", "/events",                        # panel: the robot at its state
         "/metrics/probabilities/right",
+        "/world/camera", "/world/camera/depth",                                    # camera_replay: pose, pinhole, depth
     }
     assert expected <= got, sorted(expected - got)
+    assert any(p.startswith("/world/body/") for p in got), "the feed's bodies are not drawn"
+    # one time line: every entry's stamp is in the recording's time (2023), none in 1970 or today
+    from tests.test_telemetry import rows, verify
+
+    stamps = [s for e in rows(rrd).values() for s in e["stamps"]]
+    day = 86400 * 10**9
+    assert stamps and all(abs(s - 1_700_000_000 * 10**9) < day for s in stamps), (min(stamps), max(stamps))
+    verify(rrd)
     assert any(p.startswith("/robot/panda/visual_geometries/") for p in got)
     assert rrd.with_suffix(".rbl").is_file()
     assert "/operator" in got  # the panel logs each of the executive's operator changes
     if "/metrics/latency/planner_ms" in got:  # the executive asked for a plan within the recording
         assert {"/world/plan/trajectory", "/world/plan/candidates"} <= got
+
+
+def test_the_looping_demo_keeps_a_bounded_recording_and_saves_it_at_the_end(tmp_path, cell, monkeypatch):
+    """``--loop``: the proxy keeps the newest LOOP_RRD_LIMIT in memory instead of saving the
+    stream, and when the demo is stopped the .rrd is what it held: the camera, the robot, several
+    passes of the recording, on the recording's time line, and it verifies."""
+    from handover import demo
+
+    monkeypatch.setenv("HANDOVER_REPLAY__START_DELAY_S", "1.0")
+    started = []
+    real = demo.RerunProxy
+
+    class Spy(real):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            started.append(self)
+
+    monkeypatch.setattr(demo, "RerunProxy", Spy)
+    settings = Settings(cell=cell, launcher=LauncherSettings(base_port=free_port_block(len(SERVICES))),
+                        panel=PanelSettings(port=free_port_block(1)))
+    console = Console(file=io.StringIO(), width=200, force_terminal=False)
+    rrd = tmp_path / "loop.rrd"
+    stop = threading.Event()
+    threading.Timer(25.0, stop.set).start()  # Ctrl-C after a few passes
+    run_demo(settings, None, None, 0, True, console, stop, rrd=rrd)
+
+    assert started and started[0].memory_limit == demo.LOOP_RRD_LIMIT
+    assert not rrd.with_suffix(".stream.rrd").exists()
+    from tests.test_telemetry import rows, verify
+
+    got = rows(rrd)
+    assert {"/world/camera/depth", "/robot/joint_transforms", "/metrics/latency/replay_lag_ms"} <= set(got)
+    lag = sorted(got["/metrics/latency/replay_lag_ms"]["stamps"])
+    assert lag[-1] - lag[0] > 2e9, "not several passes of the 1 s recording"
+    day = 86400 * 10**9
+    assert all(abs(s - 1_700_000_000 * 10**9) < day for e in got.values() for s in e["stamps"])
+    verify(rrd)

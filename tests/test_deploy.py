@@ -583,3 +583,35 @@ def test_the_franka_profile_runs_the_driver_in_robot_sims_place_with_its_host(co
     bad = subprocess.run(["sh", "-c", step], env={"PATH": f"{bin_}:/usr/bin:/bin", "TELEMETRY": "false", "FRANKA": "yes",
                                                   "PIP_LOG": str(tmp_path / "y")}, check=False, capture_output=True, text=True, timeout=30)
     assert bad.returncode != 0 and "FRANKA must be true or false" in bad.stderr
+
+
+def test_the_ros_profile_runs_the_bridge_with_foxglove_on_loopback(compose, tmp_path):
+    """``docker compose --profile ros up``: the ROS 2 bridge (docs/ros2.md) from its own image
+    (foxglove-sdk in it), joining zenohd as its own user, Foxglove published on the host's loopback."""
+    bridge = compose["services"]["ros_bridge"]
+    assert bridge["profiles"] == ["ros"] and bridge["image"] == "handover-ros:latest"
+    assert bridge["build"]["args"]["ROS_BRIDGE"] == "true" and "ROS_BRIDGE" not in compose["services"]["panel"]["build"]["args"]
+    assert bridge["command"] == ["python", "-m", "handover.services.ros_bridge"]
+    env = bridge["environment"]
+    assert env["HANDOVER_BUS__CONNECT"] == '["tcp/zenohd:7447"]' and env["HANDOVER_ROS_BRIDGE__FOXGLOVE_HOST"] == "0.0.0.0"
+    port = int(env["HANDOVER_ROS_BRIDGE__FOXGLOVE_PORT"])
+    assert bridge["ports"] == [f"127.0.0.1:8765:{port}/tcp"]
+    assert _config(FOXGLOVE_HOST_PORT="18765", ROS_DOMAIN_ID="7")["services"]["ros_bridge"]["environment"][
+        "HANDOVER_ROS_BRIDGE__DOMAIN_ID"] == "7"
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert [d for d in extras["ros_bridge"] if d.startswith("foxglove-sdk")] and "handover[ros_bridge]" in extras["dev"]
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "pip").write_text('#!/bin/sh\necho "$@" >> "$PIP_LOG"\n')
+    (bin_ / "pip").chmod(0o755)
+    step = next(ln for ln in _instructions() if ln.startswith("RUN") and "pip install" in ln).removeprefix("RUN ")
+    assert _arg_defaults()["ROS_BRIDGE"] == "false"
+    for rb, args in (("true", "install .[ros_bridge]"), ("false", "install .")):
+        log = tmp_path / f"pip-{rb}.log"
+        out = subprocess.run(["sh", "-c", step], env={"PATH": f"{bin_}:/usr/bin:/bin", "TELEMETRY": "false", "ROS_BRIDGE": rb,
+                                                      "PIP_LOG": str(log)}, check=False, capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0 and log.read_text().split("\n")[0] == args, (rb, out.stderr)
+    # without the extra the bridge still imports (and bridges to ROS 2); only its Foxglove server needs it
+    code = "import sys; sys.modules['foxglove'] = None; import handover.services.ros_bridge.service"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=False, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]

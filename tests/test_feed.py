@@ -333,20 +333,35 @@ def test_a_driver_style_bag_reads(recorded, tmp_path):
             w.add_message(chans[channel.id], log_time=msg.log_time, data=msg.data, publish_time=msg.publish_time, sequence=0)
         w.finish()
 
+    from handover.shared.body import sdk_to_wrist_axes
+    from handover.shared.feed.kinect import DEPTH_CHECKED_JOINTS, SOURCE_DRIVER, depth_range, infer_confidence
+    from handover.shared.handcrop import lens_coefficients
+
     with open_feed(zeroed) as r:
-        assert not r.has_truth
+        assert not r.has_truth and r.source == SOURCE_DRIVER
         assert r.base_from_camera.position == pytest.approx((0.0, 0.1, 0.5))
         assert r.base_from_camera.orientation == pytest.approx((0.0, 0.0, 1.0, 0.0), abs=1e-9)  # two 90 deg yaws
-        depth_seqs, n_bodies = [], 0
+        depth_seqs, n_bodies, depth_of, info = [], 0, {}, None
         for it in r:
+            if isinstance(it.message, CameraInfo):
+                info = it.message
             if isinstance(it.message, DepthFrame):
                 depth_seqs.append(it.message.seq)
+                depth_of[it.message.stamp_ns] = it.message.depth
             elif isinstance(it.message, BodyFrame):
                 n_bodies += 1
                 assert [b.body_id for b in it.message.bodies] == [1, 2]
-                assert (it.message.bodies[0].confidence == feed.CONFIDENCE_DEFAULT).all()
+                assert it.message.stamp_ns in depth_of  # released after the depth frame it is judged on
                 src = next(x for x in written if isinstance(x, BodyFrame) and x.stamp_ns == it.message.stamp_ns)
-                np.testing.assert_array_equal(it.message.bodies[1].positions, src.bodies[1].positions)
+                for got, want in zip(it.message.bodies, src.bodies):
+                    np.testing.assert_array_equal(got.positions, want.positions)
+                    # no confidence in the markers: inferred from the depth image (docs/kinect.md)
+                    lens = lens_coefficients(info.distortion_model, info.distortion)
+                    expect = infer_confidence(want.positions, depth_of[it.message.stamp_ns], info.fx, info.fy, info.cx, info.cy,
+                                              lens, depth_range(info.depth_mode), DEPTH_CHECKED_JOINTS)
+                    np.testing.assert_array_equal(got.confidence, expect)
+                    # the driver's orientations are SDK joint axes: hand joints converted
+                    np.testing.assert_array_equal(got.orientations, sdk_to_wrist_axes(want.orientations))
     assert depth_seqs == list(range(30)) and n_bodies == 30
 
 

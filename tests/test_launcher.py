@@ -80,3 +80,35 @@ def test_up_refuses_an_unknown_service():
     out = subprocess.run([sys.executable, "-m", "handover.cli", "up", "--only", "classifier,coffee"], capture_output=True, text=True, timeout=30)
     assert out.returncode != 0
     assert "coffee" in out.stderr
+
+
+def test_up_starts_the_ros_bridge_only_when_asked(cell, tmp_path):
+    """``handover up --only camera_replay --with ros_bridge``: the bridge joins the launcher's router
+    as its own user (through camera_replay's port: an extra adds no port), and its ROS 2 depth
+    topic reaches a client logged in as ``cli`` while the camera replays the bundled feed."""
+    from handover.shared import ros2
+    from handover.shared.feed import BUNDLED_FEED
+
+    base = free_port_block(len(SERVICES))
+    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_HEARTBEAT_S="0.3", HANDOVER_CACHE_DIR=str(tmp_path),
+               HANDOVER_REPLAY__FILE=str(BUNDLED_FEED), HANDOVER_REPLAY__LOOP="true", HANDOVER_ROS_BRIDGE__DOMAIN_ID="5")
+    out = subprocess.run([sys.executable, "-m", "handover.cli", "up", "--with", "coffee"], capture_output=True, text=True, timeout=30)
+    assert out.returncode != 0 and "coffee" in out.stderr
+    log = open(tmp_path / "up.log", "w+")
+    up = subprocess.Popen([sys.executable, "-m", "handover.cli", "up", "--base-port", str(base), "--only", "camera_replay",
+                           "--with", "ros_bridge"], env=env, stdout=log, stderr=subprocess.STDOUT)
+    assert wait_for(lambda: (tmp_path / "bus" / "credentials").exists(), 30), "no credentials were generated"
+    bus = _join(joining(Settings(cell=cell, cache_dir=tmp_path), endpoints(base).values()), 20)
+    frames = []
+    bus._session.declare_subscriber(ros2.DEPTH.key(5), lambda s: frames.append(s.payload.to_bytes()))
+    try:
+        assert wait_for(lambda: bus.alive(timeout=0.5) == {"camera_replay", "ros_bridge"}, 30), f"alive: {bus.alive()}"
+        assert wait_for(lambda: frames, 20), "no ROS 2 depth image came through the router"
+        assert frames[-1][:4] == b"\x00\x01\x00\x00"
+        log.flush()
+        assert "started ros_bridge" in (tmp_path / "up.log").read_text()
+    finally:
+        bus.close()
+        up.send_signal(signal.SIGTERM)
+        code = up.wait(timeout=15)
+    assert code == 0

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"shared": "handover.shared", "services": "handover.services", "world": "handover.world", "handover": "handover",
            "tests": "tests"}
 """Source folder -> the import name it installs as (setup.py's mapping)."""
-SERVICES = ("camera_replay", "classifier", "planner", "tasker", "robot_sim", "franka", "panel")
+SERVICES = ("camera_replay", "classifier", "planner", "tasker", "robot_sim", "franka", "panel", "ros_bridge")
 """Every package under services/: the six of the system, and franka, which stands in for robot_sim."""
 LAYERS = ("handover.shared", "handover.services", "handover.world")
 

@@ -11,6 +11,12 @@ The schedule is the recording's own log times, relative to the first message, di
 period after the previous pass's last message, and its stamps are shifted by ``k`` times the
 loop period (the span plus that frame period), so time on the bus keeps increasing and no two
 frames share a stamp; pass 0 carries the recorded stamps unchanged.
+
+The reader may hold a bare MCAP file or a rosbag2 folder (``metadata.yaml`` plus MCAP files, as
+``ros2 bag record`` writes them), the project's own recording or the Azure Kinect ROS driver's:
+the conversions happen in the reader (docs/kinect.md), so what is scheduled here is always the
+project's messages. A driver recording's body frame is emitted after the depth frame it was
+checked against, at the later of the two log times.
 """
 
 from __future__ import annotations

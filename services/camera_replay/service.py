@@ -13,6 +13,14 @@ played; a file that breaks the contract is refused with the reason (``state`` = 
 ``last_error``), and the service stays up, so the next version of the file plays without a
 restart. No file configured: the state is "no feed" and nothing is published.
 
+Time: this service defines the run's time base while it replays (handover.shared.clock). At each
+depth frame's scheduled instant its clock reads the frame's recorded stamp, and runs at
+``replay.speed`` between frames; its heartbeat carries that clock, and every other service
+follows it. Before the first frame the clock already reads the recording's time, just before its
+start (:func:`preroll`). After a recording ends the clock runs on at real speed from where it stopped.
+Telemetry: each published message goes to :meth:`Telemetry.feed` (camera pose and pinhole model,
+depth image, bodies).
+
 Status detail: the file, the frame index and count, the position and duration in recorded
 seconds, the measured depth publish rate over the last second, the target rate, the pass (with
 ``loop``), and how many frames went out more than 20 ms late.
@@ -39,6 +47,8 @@ WAIT_SLICE_S = 0.05
 LATE_S = 0.020
 """A frame published this much after its slot counts as late."""
 RATE_WINDOW_S = 1.0
+PREROLL_MARGIN_S = 1.0
+"""Added to the longest wait before the first frame (opening the file, the first heartbeat out)."""
 
 log = logging.getLogger("handover.camera_replay")
 
@@ -174,6 +184,7 @@ class Player:
         if self.cfg.start_delay_s and stop.wait(self.cfg.start_delay_s):
             return "stopped"
         ctx.state = "playing"
+        clock = ctx.clock
         t0 = time.monotonic()
         next_check = t0 + self.cfg.poll_s
         for em in replay:
@@ -193,7 +204,10 @@ class Player:
                 return "stopped"
             if now - target > LATE_S:
                 self.late += 1
+            if isinstance(em.message, DepthFrame) and clock.anchor(em.message.stamp_ns, int(target * 1e9), self.cfg.speed):
+                log.info("time base: the recording's time (%d steps)", clock.steps)
             ctx.bus.publish(em.topic, em.message)
+            self.telemetry.feed(em.message)  # off: returns at once
             if isinstance(em.message, DepthFrame):
                 self._sent.append(time.monotonic())
                 while len(self._sent) > 4 * 120:
@@ -203,11 +217,30 @@ class Player:
                 self.passes = em.loop
                 self.position_s = replay.position_s(em)
                 self.telemetry.latency("replay_lag_ms", (now - target) * 1e3, em.message.stamp_ns)
+        clock.anchor(clock.now_ns(), rate=1.0)  # the recording's day goes on at real speed, no step
         return "finished"
+
+
+def preroll(ctx: ServiceContext, path: Path | None) -> None:
+    """Start the clock in the recording's time: at most the longest wait before the first frame
+    (``start_delay_s``, plus ``await_timeout_s`` when it awaits services) before the recording's
+    first stamp. The first frame then moves the clock forward, never back, and what the run
+    stamps before it lies just before the recording on the same time line, not in another year."""
+    if path is None or _version(path) is None:
+        return
+    try:
+        with open_feed(path, cell=ctx.settings.cell) as reader:
+            start_ns = reader.summary.start_ns
+    except Exception:  # a bad file is refused, with its reason, when it is played
+        return
+    cfg = ctx.settings.replay
+    wait_s = cfg.start_delay_s + (cfg.await_timeout_s if cfg.await_services else 0.0) + PREROLL_MARGIN_S
+    ctx.clock.anchor(start_ns - int(wait_s * 1e9))
 
 
 def setup(ctx: ServiceContext):
     player = Player(ctx)
+    preroll(ctx, player.path)
     player.telemetry = open_telemetry(ctx.settings, NAME)
     if player.cfg.await_services:
         player.monitor = HealthMonitor(ctx.bus)

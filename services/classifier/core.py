@@ -1,7 +1,8 @@
 """The classifier core: depth frame + body frame + camera info -> one GraspEstimate per hand.
 
 Pure: numpy, onnxruntime and typed messages; no Zenoh, no clock, no threads. For every tracked
-hand it runs the run-time crop (handover.shared.handcrop, the same call the dataset made), rotates the
+hand it runs the run-time crop (handover.shared.handcrop, the same call the dataset made, through the
+camera's lens distortion when CameraInfo carries one), rotates the
 crop into the base's axes, samples and groups it, and classifies both hands of a body in one
 batch. What it cannot classify it says, with the reason: no body (``no_hand``), a hand joint the
 tracker does not see well enough (``low_confidence``), a hand outside the camera's range
@@ -26,7 +27,7 @@ from handover.services.classifier.features import gravity_aligned, network_input
 from handover.services.classifier.model import GraspModel, entropy, softmax
 from handover.shared.body import HAND_JOINTS, wrist_frame
 from handover.shared.geometry import matrix_pose, pose_matrix
-from handover.shared.handcrop import crop_hand
+from handover.shared.handcrop import crop_hand, lens_coefficients
 from handover.shared.messages import BodyFrame, CameraInfo, DepthFrame, GraspEstimate
 from handover.shared.seeding import derived_rng
 from handover.shared.settings import ClassifierSettings
@@ -80,6 +81,7 @@ class Classifier:
             return [GraspEstimate(**base, side=s, status="no_hand", reason="the body tracker sees no body") for s in SIDES]
 
         rng = derived_rng(self.settings.seed, depth.stamp_ns)  # this frame's draws, whatever came before
+        lens = lens_coefficients(info.distortion_model, info.distortion)  # None for a pinhole: the crop as ever
         out: list[GraspEstimate | None] = []
         pending: list[tuple[int, dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         # (slot in out, fields, cloud, T_base_wrist, crop points in the camera frame, T_cam_wrist)
@@ -92,7 +94,7 @@ class Classifier:
                     out.append(GraspEstimate(**fields, status="low_confidence", reason=f"tracker confidence {conf} < {self.settings.min_confidence}"))
                     continue
                 hand_cam = b.positions[hand_j].astype(np.float64)
-                crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, self.radius, self.n_points, rng)
+                crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, self.radius, self.n_points, rng, lens=lens)
                 if not crop.ok:
                     out.append(GraspEstimate(**fields, status=crop.status, reason=crop.reason, n_points=crop.n_valid))
                     continue

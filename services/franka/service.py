@@ -151,7 +151,7 @@ def setup(ctx: ServiceContext):
             core.executive_alive(now)
         if link.connected:
             carry_out(core.step())
-        state = core.state(time.time_ns(), ctx.settings.cell)
+        state = core.state(ctx.clock.now_ns(), ctx.settings.cell)
         if state is not None:
             ctx.bus.publish(topics.ROBOT_STATE, state)
             ticks.append(now)

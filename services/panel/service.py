@@ -16,6 +16,12 @@ Why the panel mirrors the robot and the operator into telemetry. It already hear
 TaskerState for the page, so with telemetry on it draws the robot from its URDF at the state's
 joints and logs each operator change: the recording shows them whatever the other services log.
 
+Time. The controls the panel sends, and the page's "now", are stamped on the service's clock
+(``ctx.clock``, handover.shared.clock), the one time base of the run, so the page's timeline, the
+"sent at" of a control and rerun's ``stamp`` axis show the same instants; the page writes them in
+UTC with milliseconds and the zone named, not in the browser's zone, so they read the same
+wherever the page is opened.
+
 Token. ``panel.token`` when set; else one is generated for the run and written to
 ``panel.token_file`` (default ``<cache_dir>/runs/panel-<cell>.token``, mode 600), since the
 person at the page needs it to press a button. Only its first characters and the file's path are
@@ -67,7 +73,7 @@ def setup(ctx: ServiceContext):
     telemetry.robot_model()
     health = HealthMonitor(ctx.bus)
     ledger = open_ledger(ctx.settings)
-    store = PanelStore(ctx.settings, health, telemetry, ledger=ledger)
+    store = PanelStore(ctx.settings, health, telemetry, ledger=ledger, clock=ctx.clock.now_ns)
     if ledger.persistent:
         log.info("trials kept in %s (%d loaded)", ledger.path, len(store.trials().trials))
     wire(ctx.bus, store)
@@ -86,7 +92,7 @@ def setup(ctx: ServiceContext):
     if generated:
         log.warning("%s", line)
     shutdown = threading.Event()
-    app = create_app(store, BusOutbox(ctx.bus, health), token, shutdown)
+    app = create_app(store, BusOutbox(ctx.bus, health), token, shutdown, clock=ctx.clock.now_ns)  # controls in the run's time base
     server = uvicorn.Server(uvicorn.Config(
         app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False, lifespan="off",
         timeout_graceful_shutdown=1, timeout_keep_alive=5,

@@ -20,7 +20,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Protocol
 
 from handover.services.panel.intake import TrialIntake
@@ -42,6 +42,7 @@ from handover.services.panel.models import (
     TelemetryInfo,
     Trials,
 )
+from handover.shared.clock import process_clock
 from handover.shared.messages import Control, GraspEstimate, RobotState, ServiceStatus, TaskerState, TrialRecord
 from handover.shared.settings import Settings
 from handover.shared.taxonomy import GRASP_CLASSES
@@ -106,8 +107,11 @@ class PanelStore:
     """The latest of everything the panel hears. Thread-safe: Zenoh threads write, HTTP reads."""
 
     def __init__(self, settings: Settings, health: HealthSource, telemetry: Telemetry | None = None,
-                 ledger: TrialLedger | None = None, intake: TrialIntake | None = None):
+                 ledger: TrialLedger | None = None, intake: TrialIntake | None = None, clock: Callable[[], int] | None = None):
         self.settings = settings
+        self.clock = clock or process_clock().now_ns
+        """``now_ns`` in the run's one time base (handover.shared.clock): the page's "now" is on the
+        same axis as the stamps it shows."""
         self.cfg = settings.panel
         self.health = health
         self.telemetry = telemetry or Telemetry("panel")
@@ -234,7 +238,7 @@ class PanelStore:
                                      paused=t.paused, estopped=t.estopped)
             return Status(
                 cell=self.settings.cell,
-                now_ns=time.time_ns(),
+                now_ns=self.clock(),
                 version=self.version,
                 services=services,
                 feed=feed,

@@ -97,7 +97,7 @@ def setup(ctx: ServiceContext):
                 d = min(elapsed, period)
                 sim.step(d)
                 elapsed -= d
-            ctx.bus.publish(topics.ROBOT_STATE, sim.state(time.time_ns(), ctx.settings.cell))
+            ctx.bus.publish(topics.ROBOT_STATE, sim.state(ctx.clock.now_ns(), ctx.settings.cell))
             ticks.append(now)
             ctx.state = sim.mode
             next_at += period

@@ -7,6 +7,11 @@ handed to the next tick. Each tick runs in the main thread on an absolute schedu
 (``t0 + k / tick_hz``, so lateness does not accumulate), builds the Observation, calls
 ``Executive.tick`` and sends what comes back.
 
+Time: the core runs on the monotonic clock (``now`` is ``time.monotonic()``, and it stamps what it
+sends with that ``now``), because its timeouts must not jump when the time base does. The shell
+restamps every outgoing message into the run's one time base (``ctx.clock``,
+handover.shared.clock): the recording's time while a feed is replayed, wall time live.
+
 Plans never block the tick: a PlanRequest goes to one worker thread, which queries the planner's
 queryable and puts the reply (or the query's error) on a queue the next tick drains. The core
 keeps at most one request outstanding and gives up on one that is not answered in time.
@@ -157,6 +162,8 @@ def setup(ctx: ServiceContext):
 
     def send(msgs) -> None:
         for m in msgs:
+            # the core stamped it with its monotonic ``now``: the same instant in the run's time base
+            m = m.model_copy(update={"stamp_ns": ctx.clock.at_monotonic_ns(m.stamp_ns)})
             if isinstance(m, RobotCommand):
                 ctx.bus.publish(topics.ROBOT_COMMAND, m)
             elif isinstance(m, PlanRequest):

@@ -16,8 +16,16 @@ Azure Kinect Body Tracking order), ``type`` SPHERE, 5 cm, lifetime 0.25 s, ``hea
 the depth camera frame, position in metres, orientation the joint orientation. The driver does
 not publish the joint confidence; we carry it in the marker's ``text`` as ``confidence=<0-3>``
 (``text`` is only drawn for TEXT_VIEW_FACING markers, so viewers ignore it, and neither the
-marker's identity (ns, id) nor its colour changes with it). A marker without it (a real driver
-bag) reads as MEDIUM (2), the highest level the Body Tracking SDK reports today.
+marker's identity (ns, id) nor its colour changes with it). A marker without it in one of our
+files reads as MEDIUM (2), the highest level the Body Tracking SDK reports today.
+
+Recordings of the real driver (:mod:`kinect`, docs/kinect.md) are told apart by what they lack
+(our metadata record, confidence in the markers) and converted at this edge: their
+``rational_polynomial`` lens goes to the crop, their hand orientations from the SDK's joint axes
+to the wrist frame, and their joint confidence is inferred from the depth image. A feed may be a
+rosbag2 folder (:mod:`rosbag2`); every channel we write carries the ``offered_qos_profiles``
+that ``ros2 bag play`` replays with (``/tf_static`` latched). Our own feeds take none of the
+conversion paths and read exactly as before.
 
 Choices worth knowing:
 
@@ -45,6 +53,9 @@ The package, one concern per module (no module imports one below it in this list
 ``contract``       topics, ROS types, frames, encodings, marker constants, the confidence
                    convention, metadata name and version, :class:`FeedError`
 ``msgdefs``        the ROS 2 ``.msg`` definition text, :func:`msgdef`
+``rosbag2``        rosbag2 folders (``metadata.yaml``), the QoS profiles a channel offers
+``kinect``         the Azure Kinect ROS driver's conventions: source detection, inferred
+                   joint confidence
 ``cdr``            the CDR writer and the encoders (``encode_*``, :func:`truth_json`)
 ``decode``         the decoders (:func:`decode_image`, :func:`body_frame_from_markers`,
                    :func:`truth_from_json`, camera info fields, the tf composition)

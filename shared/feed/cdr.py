@@ -1,4 +1,5 @@
-"""CDR encoding: our messages as the ROS 2 messages of the feed.
+"""CDR encoding: our messages as the ROS 2 messages of the feed (and of the live bus's ROS 2 view,
+services/ros_bridge: joint states, tf, trajectories, JSON strings).
 
 Little-endian CDR, XCDR1 alignment as ROS 2 uses (relative to the end of the 4-byte
 encapsulation header, 8 for float64), written by hand (struct + one buffer copy):
@@ -72,6 +73,20 @@ class _Cdr:
         self.u32(len(data))
         self.b += data
 
+    def f64seq(self, values) -> None:
+        """A ``float64[]``: the count, then the values 8-aligned (none: the count alone)."""
+        a = np.ascontiguousarray(values, dtype="<f8").ravel()
+        self.u32(len(a))
+        if len(a):
+            self.align(8)
+            self.b += a.tobytes()
+
+    def strings(self, values) -> None:
+        """A ``string[]``."""
+        self.u32(len(values))
+        for v in values:
+            self.string(v)
+
     def time(self, stamp_ns: int) -> None:
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
         if sec > 2**31 - 1:
@@ -100,15 +115,20 @@ def encode_image(frame: DepthFrame) -> bytes:
 
 
 def encode_camera_info(info: CameraInfo) -> bytes:
-    """``sensor_msgs/msg/CameraInfo``: K from fx, fy, cx, cy; R identity; P = [K | 0]."""
+    """``sensor_msgs/msg/CameraInfo``: K from fx, fy, cx, cy; R identity; P = [K | 0]. The
+    distortion model and coefficients as given, except that ``plumb_bob`` without coefficients
+    (the default of a simulated camera) is written with its five, all zero, as ROS expects."""
     c = _Cdr()
     c.header(info.stamp_ns, info.frame_id)
     c.u32(info.height)
     c.u32(info.width)
+    d = list(info.distortion)
+    if not d and info.distortion_model == "plumb_bob":
+        d = [0.0] * 5  # plumb_bob has five coefficients; an empty D says no model at all
     c.string(info.distortion_model)
-    c.u32(len(info.distortion))
-    if info.distortion:
-        c.f64s(*info.distortion)
+    c.u32(len(d))
+    if d:
+        c.f64s(*d)
     c.f64s(info.fx, 0.0, info.cx, 0.0, info.fy, info.cy, 0.0, 0.0, 1.0)
     c.f64s(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     c.f64s(info.fx, 0.0, info.cx, 0.0, 0.0, info.fy, info.cy, 0.0, 0.0, 0.0, 1.0, 0.0)
@@ -122,20 +142,67 @@ def encode_camera_info(info: CameraInfo) -> bytes:
     return bytes(c.b)
 
 
-def encode_tf_static(info: CameraInfo) -> bytes:
-    """``tf2_msgs/msg/TFMessage`` with one transform: ``parent_frame`` -> the camera frame."""
-    p = info.base_from_camera
+Transform = tuple[str, str, tuple[float, float, float], tuple[float, float, float, float]]
+"""One tf edge: parent frame, child frame, translation (m), rotation (quaternion x, y, z, w)."""
+
+
+def encode_transforms(stamp_ns: int, transforms: list[Transform]) -> bytes:
+    """``tf2_msgs/msg/TFMessage``: one ``TransformStamped`` per edge, all at ``stamp_ns``."""
     c = _Cdr()
-    c.u32(1)
-    c.header(info.stamp_ns, info.parent_frame)
-    c.string(info.frame_id)
-    c.f64s(*p.position)
-    c.f64s(*p.orientation)
+    c.u32(len(transforms))
+    for parent, child, position, orientation in transforms:
+        c.header(stamp_ns, parent)
+        c.string(child)
+        c.f64s(*position)
+        c.f64s(*orientation)
     return bytes(c.b)
 
 
-def encode_markers(body_frame: BodyFrame) -> bytes:
-    """``visualization_msgs/msg/MarkerArray``: 32 SPHERE markers per body, driver numbering."""
+def encode_tf_static(info: CameraInfo) -> bytes:
+    """``tf2_msgs/msg/TFMessage`` with one transform: ``parent_frame`` -> the camera frame."""
+    p = info.base_from_camera
+    return encode_transforms(info.stamp_ns, [(info.parent_frame, info.frame_id, p.position, p.orientation)])
+
+
+def encode_joint_state(stamp_ns: int, names, position, velocity=(), effort=(), frame_id: str = "") -> bytes:
+    """``sensor_msgs/msg/JointState``: names with positions (and velocities, efforts when given)."""
+    c = _Cdr()
+    c.header(stamp_ns, frame_id)
+    c.strings(list(names))
+    c.f64seq(position)
+    c.f64seq(velocity)
+    c.f64seq(effort)
+    return bytes(c.b)
+
+
+def encode_joint_trajectory(stamp_ns: int, frame_id: str, names, times, positions, velocities) -> bytes:
+    """``trajectory_msgs/msg/JointTrajectory``: one point per sample, ``time_from_start`` from ``times`` (s)."""
+    c = _Cdr()
+    c.header(stamp_ns, frame_id)
+    c.strings(list(names))
+    t = np.asarray(times, dtype=float)
+    c.u32(len(t))
+    for i in range(len(t)):
+        c.f64seq(positions[i])
+        c.f64seq(velocities[i])
+        c.f64seq(())  # accelerations
+        c.f64seq(())  # effort
+        sec, nsec = divmod(round(float(t[i]) * 1e9), 1_000_000_000)
+        c.i32(sec)
+        c.u32(nsec)
+    return bytes(c.b)
+
+
+def encode_string(text: str) -> bytes:
+    """``std_msgs/msg/String``."""
+    c = _Cdr()
+    c.string(text)
+    return bytes(c.b)
+
+
+def encode_markers(body_frame: BodyFrame, confidence: bool = True) -> bytes:
+    """``visualization_msgs/msg/MarkerArray``: 32 SPHERE markers per body, driver numbering.
+    ``confidence=False`` leaves ``text`` empty, as the Azure Kinect ROS driver does."""
     c = _Cdr()
     c.u32(len(body_frame.bodies) * JOINT_COUNT)
     for body in body_frame.bodies:
@@ -161,7 +228,7 @@ def encode_markers(body_frame: BodyFrame) -> bytes:
             c.string("")  # texture.format
             c.u32(0)  # texture.data
             c.u32(0)  # uv_coordinates
-            c.string(f"confidence={int(conf[j])}")
+            c.string(f"confidence={int(conf[j])}" if confidence else "")
             c.string("")  # mesh_resource
             c.string("")  # mesh_file.filename
             c.u32(0)  # mesh_file.data
@@ -180,6 +247,4 @@ def truth_json(truth: Truth) -> str:
 
 
 def encode_truth(truth: Truth) -> bytes:
-    c = _Cdr()
-    c.string(truth_json(truth))
-    return bytes(c.b)
+    return encode_string(truth_json(truth))

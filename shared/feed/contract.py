@@ -49,7 +49,8 @@ MARKER_LIFETIME_NS = 250_000_000
 JOINT_ID_STRIDE = 100
 """``marker.id = body_id * 100 + joint``, as the Azure Kinect ROS driver numbers them."""
 CONFIDENCE_DEFAULT = CONFIDENCE_MEDIUM
-"""MEDIUM: what a marker without ``confidence=`` in its text (a real driver bag) reads as."""
+"""MEDIUM: what a marker without ``confidence=`` in its text reads as in one of the project's
+files. A real driver recording's confidence is inferred instead (:mod:`handover.shared.feed.kinect`)."""
 CONFIDENCE_RE = re.compile(r"confidence=(\d+)")
 """The joint confidence in a body marker's ``text``: ``confidence=<0-3>``."""
 METADATA_NAME = "handover"
@@ -64,6 +65,13 @@ DEPTH_MODES: dict[tuple[int, int], str] = {
     (1024, 1024): "WFOV_UNBINNED",
 }
 """Azure Kinect depth modes by (width, height): the fallback when a file names none."""
+DEPTH_MODE_RANGES: dict[str, tuple[float, float]] = {
+    "NFOV_2X2BINNED": (0.5, 5.46),
+    "NFOV_UNBINNED": (0.5, 3.86),
+    "WFOV_2X2BINNED": (0.25, 2.88),
+    "WFOV_UNBINNED": (0.25, 2.21),
+}
+"""Each depth mode's operating range (m), Azure Kinect DK hardware specification."""
 
 
 BUNDLED_FEED = Path(__file__).resolve().parents[2] / "data" / "hold-pinch-side.mcap"

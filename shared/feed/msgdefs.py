@@ -45,11 +45,38 @@ _MSG: dict[str, str] = {
         "bool mesh_use_embedded_materials\n"
     ),
     "visualization_msgs/MarkerArray": "Marker[] markers\n",
+    # The live bus's extra types (services/ros_bridge; docs/ros2.md), not in a feed.
+    "sensor_msgs/JointState": "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n",
+    "trajectory_msgs/JointTrajectoryPoint": (
+        "float64[] positions\nfloat64[] velocities\nfloat64[] accelerations\nfloat64[] effort\n"
+        "builtin_interfaces/Duration time_from_start\n"
+    ),
+    "trajectory_msgs/JointTrajectory": "std_msgs/Header header\nstring[] joint_names\nJointTrajectoryPoint[] points\n",
 }
 _PRIMITIVES = {
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
     "int32", "uint32", "int64", "uint64", "string", "wstring",
 }
+
+
+def definition(name: str) -> str:
+    """The ``.msg`` text of one type (``pkg/Type`` or ``pkg/msg/Type``), without its dependencies."""
+    return _MSG[name.replace("/msg/", "/")]
+
+
+def dependencies(type_name: str) -> list[str]:
+    """Every type ``type_name`` uses, directly or not, as ``pkg/Type``, each once."""
+    root = type_name.replace("/msg/", "/")
+    order: list[str] = []
+
+    def visit(name: str) -> None:
+        for dep in _deps(name):
+            if dep not in order and dep != root:
+                order.append(dep)
+                visit(dep)
+
+    visit(root)
+    return order
 
 
 def _deps(name: str) -> list[str]:
@@ -71,15 +98,7 @@ def msgdef(type_name: str) -> str:
     """The concatenated ROS 2 message definition of ``type_name`` (``pkg/msg/Type``) as rosbag2
     writes it into an MCAP schema: the type's own text, then every dependency once."""
     root = type_name.replace("/msg/", "/")
-    order: list[str] = []
-
-    def visit(name: str) -> None:
-        for dep in _deps(name):
-            if dep not in order and dep != root:
-                order.append(dep)
-                visit(dep)
-
-    visit(root)
+    order = dependencies(root)
     sep = "=" * 80
     parts = [_MSG[root]] + [f"{sep}\nMSG: {dep}\n{_MSG[dep]}" for dep in order]
     return "\n".join(p.rstrip("\n") for p in parts) + "\n"

@@ -7,6 +7,13 @@ Opening verifies the whole file: the profile, every required topic with its sche
 chunk's CRC, every message decoded and converted, camera info and image sizes consistent, the
 tf tree reaching the camera. A broken recording is refused up front with a :class:`FeedError`
 naming the file, the topic and the problem, not half-way through a replay.
+
+A feed is an MCAP file or a rosbag2 folder (``metadata.yaml`` plus MCAP files, as ``ros2 bag
+record`` writes them), read in order as one recording. A recording of the Azure Kinect ROS
+driver (no project metadata, no confidence in its markers) is read with the driver's
+conventions converted at this edge, and only there (docs/kinect.md): hand orientations from the
+SDK's joint axes to the wrist frame, joint confidence inferred from the depth image. The
+project's own feeds take none of these paths and read exactly as they always did.
 """
 
 from __future__ import annotations
@@ -44,6 +51,10 @@ from handover.shared.feed.decode import (
     decoder_for,
     truth_from_json,
 )
+from handover.shared.body import sdk_to_wrist_axes
+from handover.shared.feed.kinect import DEPTH_CHECKED_JOINTS, SOURCE_DRIVER, SOURCE_HANDOVER, SOURCES, depth_range, detect_source, infer_confidence
+from handover.shared.feed.rosbag2 import bag_files, is_bag_folder
+from handover.shared.handcrop import lens_coefficients
 from handover.shared.messages import BodyFrame, CameraInfo, DepthFrame, Message, Pose, Truth
 
 
@@ -97,6 +108,8 @@ class FeedSummary:
     chunks: int
     compression: str
     metadata: dict[str, str] = field(default_factory=dict)
+    source: str = SOURCE_HANDOVER
+    """The convention the file follows (:mod:`handover.shared.feed.kinect`)."""
 
     @property
     def duration_s(self) -> float:
@@ -144,49 +157,45 @@ class FeedSummary:
         ]
         for s in self.topics.values():
             lines.append(f"  {s.topic:<22} {s.type:<36} {s.count:>6} msgs  {s.rate_hz:7.2f} Hz")
+        if self.source != SOURCE_HANDOVER:
+            lines.append(f"  recorded by the Azure Kinect ROS driver ({self.source}): SDK joint axes converted, "
+                         "joint confidence inferred from depth (docs/kinect.md)")
         return "\n".join(lines)
 
 
-class FeedReader:
-    """A verified recorded feed: iterate it for ``FeedItem(log_time_ns, topic, message)`` in log
-    time order, as our messages. Opening verifies the whole file (see the module docstring)."""
+class _Part:
+    """One MCAP file of a feed (a bare file is one part; a rosbag2 folder holds one or more)."""
 
-    def __init__(self, path: str | os.PathLike, *, cell: str = "cell0"):
+    def __init__(self, path: Path):
         from mcap.reader import make_reader
 
-        self.path = Path(path)
-        self.cell = cell
+        self.path = path
         try:
-            self._file = open(self.path, "rb")
+            self.file = open(path, "rb")
         except OSError as exc:
-            raise FeedError(self.path, None, f"cannot open ({exc.strerror or exc})") from None
+            raise FeedError(path, None, f"cannot open ({exc.strerror or exc})") from None
         try:
             self._check_magic()
             try:
-                self._reader = make_reader(self._file, validate_crcs=True)
-                header = self._reader.get_header()
-                summary = self._reader.get_summary()
+                self.reader = make_reader(self.file, validate_crcs=True)
+                header = self.reader.get_header()
+                summary = self.reader.get_summary()
             except Exception as exc:
-                raise FeedError(self.path, None, f"not a readable MCAP file ({_short_error(exc)})") from None
+                raise FeedError(path, None, f"not a readable MCAP file ({_short_error(exc)})") from None
             if header.profile != PROFILE:
-                raise FeedError(self.path, None, f"MCAP profile {header.profile!r}, expected {PROFILE!r} (ROS 2, CDR)")
+                raise FeedError(path, None, f"MCAP profile {header.profile!r}, expected {PROFILE!r} (ROS 2, CDR)")
             if summary is None:
-                raise FeedError(self.path, None, "no summary section (the recording was not closed properly)")
-            self._summary = summary
-            self._topic_of = {cid: ch.topic for cid, ch in summary.channels.items()}
-            self._check_channels()
-            self._metadata = self._read_metadata()
-            self._decoders: dict[int, Callable[[bytes], Any]] = {}
-            self._verify()
+                raise FeedError(path, None, "no summary section (the recording was not closed properly)")
         except BaseException:
-            self._file.close()
+            self.file.close()
             raise
-
-    # -- structure ----------------------------------------------------------------------------
+        self.summary = summary
+        self.topic_of = {cid: ch.topic for cid, ch in summary.channels.items()}
+        self.channels_of: dict[str, list[int]] = {}
 
     def _check_magic(self) -> None:
         magic = b"\x89MCAP0\r\n"
-        f = self._file
+        f = self.file
         head = f.read(len(magic))
         if head != magic:
             raise FeedError(self.path, None, "not an MCAP file (no MCAP magic at the start)")
@@ -195,11 +204,47 @@ class FeedReader:
             raise FeedError(self.path, None, "truncated: no MCAP magic at the end (the recording was not finished)")
         f.seek(0)
 
+    def close(self) -> None:
+        self.file.close()
+
+
+class FeedReader:
+    """A verified recorded feed: iterate it for ``FeedItem(log_time_ns, topic, message)`` in log
+    time order, as our messages. Opening verifies the whole file (see the module docstring).
+
+    ``path`` is an MCAP file or a rosbag2 folder (``metadata.yaml`` plus MCAP files, read in
+    order as one feed; :mod:`handover.shared.feed.rosbag2`). ``source`` is the convention the
+    file follows (:mod:`handover.shared.feed.kinect`): None detects it; a recording of the Azure
+    Kinect ROS driver gets its hand orientations converted to the wrist frame and its joint
+    confidence inferred from the depth image; the project's own feeds read unchanged."""
+
+    def __init__(self, path: str | os.PathLike, *, cell: str = "cell0", source: str | None = None):
+        self.path = Path(path)
+        self.cell = cell
+        if source is not None and source not in SOURCES:
+            raise ValueError(f"source {source!r}: expected one of {', '.join(SOURCES)} or None")
+        files = bag_files(self.path) if is_bag_folder(self.path) else [self.path]
+        self._parts: list[_Part] = []
+        try:
+            for f in files:
+                self._parts.append(_Part(f))
+            self._check_channels()
+            self._metadata = self._read_metadata()
+            self._decoders: dict[tuple[int, int], Callable[[bytes], Any]] = {}
+            self.source = source or detect_source(self._metadata, self._first_marker_text())
+            """:data:`~handover.shared.feed.kinect.SOURCE_HANDOVER` or ``SOURCE_DRIVER``."""
+            self._verify()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- structure ----------------------------------------------------------------------------
+
     def _check_channels(self) -> None:
-        s = self._summary
         by_topic: dict[str, list] = {}
-        for ch in s.channels.values():
-            by_topic.setdefault(ch.topic, []).append(ch)
+        for part in self._parts:
+            for ch in part.summary.channels.values():
+                by_topic.setdefault(ch.topic, []).append((part, ch))
         present = ", ".join(sorted(by_topic)) or "none"
         for topic, type_name in FEED_TOPICS.items():
             chans = by_topic.get(topic)
@@ -207,51 +252,70 @@ class FeedReader:
                 if topic in REQUIRED_TOPICS:
                     raise FeedError(self.path, topic, f"missing: the recording has no {topic} ({type_name}) channel; topics present: {present}")
                 continue
-            for ch in chans:
-                schema = s.schemas.get(ch.schema_id)
+            for part, ch in chans:
+                schema = part.summary.schemas.get(ch.schema_id)
                 if schema is None:
-                    raise FeedError(self.path, topic, "channel has no schema")
+                    raise FeedError(part.path, topic, "channel has no schema")
                 if schema.name.replace("/msg/", "/") != type_name.replace("/msg/", "/"):
-                    raise FeedError(self.path, topic, f"type {schema.name}, expected {type_name}")
+                    raise FeedError(part.path, topic, f"type {schema.name}, expected {type_name}")
                 if schema.encoding != "ros2msg":
-                    raise FeedError(self.path, topic, f"schema encoding {schema.encoding!r}, expected 'ros2msg'")
+                    raise FeedError(part.path, topic, f"schema encoding {schema.encoding!r}, expected 'ros2msg'")
                 if ch.message_encoding != "cdr":
-                    raise FeedError(self.path, topic, f"message encoding {ch.message_encoding!r}, expected 'cdr'")
-        self._channels_of = {t: [c.id for c in by_topic.get(t, [])] for t in FEED_TOPICS}
+                    raise FeedError(part.path, topic, f"message encoding {ch.message_encoding!r}, expected 'cdr'")
+        for part in self._parts:
+            part.channels_of = {t: [c.id for c in part.summary.channels.values() if c.topic == t] for t in FEED_TOPICS}
+        self._channels_of = {t: [c.id for _p, c in by_topic.get(t, [])] for t in FEED_TOPICS}
 
     def _read_metadata(self) -> dict[str, str]:
-        try:
-            for md in self._reader.iter_metadata():
-                if md.name == METADATA_NAME:
-                    return dict(md.metadata)
-        except Exception as exc:
-            raise FeedError(self.path, None, f"metadata unreadable ({_short_error(exc)})") from None
+        for part in self._parts:
+            try:
+                for md in part.reader.iter_metadata():
+                    if md.name == METADATA_NAME:
+                        return dict(md.metadata)
+            except Exception as exc:
+                raise FeedError(part.path, None, f"metadata unreadable ({_short_error(exc)})") from None
         return {}
+
+    def _first_marker_text(self) -> str | None:
+        """The ``text`` of the first body marker (the convention check of
+        :func:`~handover.shared.feed.kinect.detect_source`), None without markers."""
+        if self._metadata.get("format"):
+            return None  # the metadata decides
+        for part, topic, record in self._records(only=BODY_TOPIC):
+            try:
+                markers = self._ros(part, record.channel_id, record.data).markers
+            except Exception as exc:
+                raise FeedError(part.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
+            if markers:
+                return markers[0].text or ""
+        return None
 
     # -- decoding -----------------------------------------------------------------------------
 
-    def _ros(self, channel_id: int, data: bytes) -> Any:
-        dec = self._decoders.get(channel_id)
+    def _ros(self, part: _Part, channel_id: int, data: bytes) -> Any:
+        key = (id(part), channel_id)
+        dec = self._decoders.get(key)
         if dec is None:
-            ch = self._summary.channels[channel_id]
-            dec = self._decoders[channel_id] = decoder_for(self._summary.schemas[ch.schema_id])
+            ch = part.summary.channels[channel_id]
+            dec = self._decoders[key] = decoder_for(part.summary.schemas[ch.schema_id])
         return dec(data)
 
-    def _decode(self, topic: str, record, index: int) -> Message | None:
+    def _decode(self, part: _Part, topic: str, record, index: int) -> Message | None:
         """:meth:`_convert`, with any failure refused as a FeedError naming the topic and time."""
         try:
-            return self._convert(topic, record, index)
+            return self._convert(part, topic, record, index)
         except Exception as exc:
-            raise FeedError(self.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
+            raise FeedError(part.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
 
-    def _convert(self, topic: str, record, index: int) -> Message | None:
+    def _convert(self, part: _Part, topic: str, record, index: int) -> Message | None:
         """Our message for one MCAP message record (None for /tf_static, folded into CameraInfo)."""
         if topic == DEPTH_TOPIC:
             stamp, frame_id, depth = decode_image(record.data)
             seq = record.sequence if record.sequence or index == 0 else index
             return DepthFrame(stamp_ns=stamp, cell=self.cell, frame_id=frame_id, seq=seq, depth=depth)
         if topic == CAMERA_INFO_TOPIC:
-            fields = camera_info_fields(self._ros(record.channel_id, record.data))
+            fields = camera_info_fields(self._ros(part, record.channel_id, record.data))
+            lens_coefficients(fields["distortion_model"], fields["distortion"])  # refuses a lens the crop cannot undo
             return CameraInfo(
                 **fields,
                 cell=self.cell,
@@ -260,9 +324,14 @@ class FeedReader:
                 base_from_camera=self._base_from(fields["frame_id"]),
             )
         if topic == BODY_TOPIC:
-            return body_frame_from_markers(self._ros(record.channel_id, record.data), record.log_time, self.cell)
+            frame = body_frame_from_markers(self._ros(part, record.channel_id, record.data), record.log_time, self.cell)
+            if self.source == SOURCE_DRIVER and frame.bodies:
+                frame = frame.model_copy(update={"bodies": [
+                    b.model_copy(update={"orientations": sdk_to_wrist_axes(b.orientations)}) for b in frame.bodies
+                ]})
+            return frame
         if topic == TRUTH_TOPIC:
-            return truth_from_json(self._ros(record.channel_id, record.data).data, self.cell)
+            return truth_from_json(self._ros(part, record.channel_id, record.data).data, self.cell)
         if topic == TF_STATIC_TOPIC:
             return None
         raise AssertionError(topic)
@@ -273,56 +342,63 @@ class FeedReader:
             raise ValueError(f"camera frame {frame_id!r} is not reachable from {BASE_FRAME} in /tf_static")
         return tf
 
-    def _records(self, only: str | None = None) -> Iterator[tuple[str, Any]]:
-        """Every message record in file order (``only``: of that topic), chunk by chunk, with
-        each chunk's CRC checked. A chunk that does not read is refused naming its topics."""
+    def _records(self, only: str | None = None) -> Iterator[tuple[_Part, str, Any]]:
+        """Every message record in file order, part by part (``only``: of that topic), chunk by
+        chunk, with each chunk's CRC checked. A chunk that does not read is refused naming its
+        file and topics."""
+        for part in self._parts:
+            yield from self._part_records(part, only)
+
+    def _part_records(self, part: _Part, only: str | None) -> Iterator[tuple[_Part, str, Any]]:
         from mcap.records import Chunk
         from mcap.stream_reader import breakup_chunk
         from mcap.data_stream import ReadDataStream
         from mcap.records import Message as McapMessage
 
-        s = self._summary
+        s = part.summary
         if not s.chunk_indexes:
             try:
-                for _schema, channel, record in self._reader.iter_messages(log_time_order=False):
+                for _schema, channel, record in part.reader.iter_messages(log_time_order=False):
                     if only is None or channel.topic == only:
-                        yield channel.topic, record
+                        yield part, channel.topic, record
             except Exception as exc:
-                raise FeedError(self.path, None, f"messages unreadable ({_short_error(exc)})") from None
+                raise FeedError(part.path, None, f"messages unreadable ({_short_error(exc)})") from None
             return
-        wanted = None if only is None else set(self._channels_of.get(only, ()))
+        wanted = None if only is None else set(part.channels_of.get(only, ()))
+        if wanted is not None and not wanted:
+            return
         for ci in s.chunk_indexes:
             if wanted is not None and ci.message_index_offsets and not wanted & ci.message_index_offsets.keys():
                 continue
-            topics = sorted({self._topic_of.get(cid, f"channel {cid}") for cid in ci.message_index_offsets}) or ["(not indexed)"]
+            topics = sorted({part.topic_of.get(cid, f"channel {cid}") for cid in ci.message_index_offsets}) or ["(not indexed)"]
             try:
-                self._file.seek(ci.chunk_start_offset + 1 + 8)
-                chunk = Chunk.read(ReadDataStream(self._file))
+                part.file.seek(ci.chunk_start_offset + 1 + 8)
+                chunk = Chunk.read(ReadDataStream(part.file))
                 records = breakup_chunk(chunk, validate_crc=True)
             except Exception as exc:
                 raise FeedError(
-                    self.path,
+                    part.path,
                     ", ".join(topics),
                     f"corrupt chunk at byte {ci.chunk_start_offset} (log times {ci.message_start_time}-{ci.message_end_time} ns): {_short_error(exc)}",
                 ) from None
             for record in records:
                 if isinstance(record, McapMessage):
-                    topic = self._topic_of.get(record.channel_id)
+                    topic = part.topic_of.get(record.channel_id)
                     if topic is None:
-                        raise FeedError(self.path, None, f"a message on unknown channel {record.channel_id}")
+                        raise FeedError(part.path, None, f"a message on unknown channel {record.channel_id}")
                     if only is None or topic == only:
-                        yield topic, record
+                        yield part, topic, record
 
     def _verify(self) -> None:
         # Pass 1, the chunks holding /tf_static (small, usually the first): the camera's pose.
         tf_edges: dict[str, tuple[str, tuple, tuple]] = {}
-        for topic, record in self._records(only=TF_STATIC_TOPIC):
+        for part, topic, record in self._records(only=TF_STATIC_TOPIC):
             try:
-                for tr in self._ros(record.channel_id, record.data).transforms:
+                for tr in self._ros(part, record.channel_id, record.data).transforms:
                     t, q = tr.transform.translation, tr.transform.rotation
                     tf_edges[tr.child_frame_id] = (tr.header.frame_id, (t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
             except Exception as exc:
-                raise FeedError(self.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
+                raise FeedError(part.path, topic, f"message at log time {record.log_time} ns does not decode ({_short_error(exc)})") from None
         if not tf_edges:
             raise FeedError(self.path, TF_STATIC_TOPIC, f"has no transforms (needs {BASE_FRAME} -> {CAMERA_FRAME})")
         self._tree = self._compose_tree(tf_edges)
@@ -332,14 +408,14 @@ class FeedReader:
         frames: list[tuple[int, int, str]] = []
         body_frames: set[str] = set()
         index = 0
-        for topic, record in self._records():
+        for part, topic, record in self._records():
             st = stats.setdefault(topic, [0, record.log_time, record.log_time])
             st[0] += 1
             st[1] = min(st[1], record.log_time)
             st[2] = max(st[2], record.log_time)
             if topic == TF_STATIC_TOPIC:
                 continue
-            msg = self._decode(topic, record, index)
+            msg = self._decode(part, topic, record, index)
             if topic == DEPTH_TOPIC:
                 index += 1
                 frames.append((msg.width, msg.height, msg.frame_id))
@@ -364,10 +440,11 @@ class FeedReader:
         topic_stats = {
             t: TopicStats(t, FEED_TOPICS[t], *stats[t]) for t in FEED_TOPICS if t in stats
         }
-        compressions = sorted({ci.compression or "none" for ci in self._summary.chunk_indexes}) or ["none"]
+        chunk_indexes = [ci for part in self._parts for ci in part.summary.chunk_indexes]
+        compressions = sorted({ci.compression or "none" for ci in chunk_indexes}) or ["none"]
         self.summary = FeedSummary(
             path=str(self.path),
-            size_bytes=os.path.getsize(self.path),
+            size_bytes=sum(os.path.getsize(part.path) for part in self._parts),
             start_ns=min(s.first_ns for s in topic_stats.values()),
             end_ns=max(s.last_ns for s in topic_stats.values()),
             topics=topic_stats,
@@ -376,9 +453,10 @@ class FeedReader:
             depth_mode=self._metadata.get("depth_mode") or DEPTH_MODES.get((width, height), ""),
             frame_id=frame_id,
             parent_frame=BASE_FRAME,
-            chunks=len(self._summary.chunk_indexes),
+            chunks=len(chunk_indexes),
             compression=",".join(compressions),
             metadata=self._metadata,
+            source=self.source,
         )
         """Counts, times and rates per topic, measured by the verification pass."""
 
@@ -407,6 +485,11 @@ class FeedReader:
     # -- public -------------------------------------------------------------------------------
 
     @property
+    def files(self) -> list[Path]:
+        """The MCAP files read: the file itself, or a rosbag2 folder's, in order."""
+        return [part.path for part in self._parts]
+
+    @property
     def depth_mode(self) -> str:
         """The Azure Kinect depth mode the file names, else the one its resolution implies."""
         return self.summary.depth_mode
@@ -428,21 +511,86 @@ class FeedReader:
 
     def items(self, topics: list[str] | None = None) -> Iterator[FeedItem]:
         """A fresh pass over the feed in log time order (ties in file order). ``/tf_static`` is
-        folded into CameraInfo and not yielded."""
+        folded into CameraInfo and not yielded. A driver recording's body frame comes right
+        after the depth frame of its stamp, whose pixels its confidence is inferred from
+        (:meth:`_with_confidence`)."""
         wanted = [t for t in (topics or FEED_TOPICS) if t != TF_STATIC_TOPIC and self._channels_of.get(t)]
+        if self.source == SOURCE_DRIVER and BODY_TOPIC in wanted:
+            return self._with_confidence(self._items([*wanted, *(t for t in (DEPTH_TOPIC, CAMERA_INFO_TOPIC) if t not in wanted)]), set(wanted))
+        return self._items(wanted)
+
+    def _items(self, wanted: list[str]) -> Iterator[FeedItem]:
         index = 0
         try:
-            messages = self._reader.iter_messages(topics=wanted, log_time_order=True)
-            for _schema, channel, record in messages:
-                topic = channel.topic
-                msg = self._decode(topic, record, index)
-                if topic == DEPTH_TOPIC:
-                    index += 1
-                yield FeedItem(record.log_time, topic, msg)
+            for part in self._parts:
+                mine = [t for t in wanted if part.channels_of.get(t)]
+                if not mine:
+                    continue
+                for _schema, channel, record in part.reader.iter_messages(topics=mine, log_time_order=True):
+                    topic = channel.topic
+                    msg = self._decode(part, topic, record, index)
+                    if topic == DEPTH_TOPIC:
+                        index += 1
+                    yield FeedItem(record.log_time, topic, msg)
         except FeedError:
             raise
         except Exception as exc:  # the file changed under us, or a chunk went bad since open
             raise FeedError(self.path, None, f"read failed ({_short_error(exc)})") from None
+
+    _PENDING_MAX = 8
+    """Driver body frames held at most while waiting for their depth frame."""
+
+    def _with_confidence(self, items: Iterator[FeedItem], wanted: set[str]) -> Iterator[FeedItem]:
+        """A driver recording's items with each body frame's confidence inferred from the depth
+        frame of the same stamp (:func:`~handover.shared.feed.kinect.infer_confidence`). A body
+        frame read before its depth frame waits for it (logged then at the depth frame's time);
+        one whose depth frame never comes is judged by projection alone."""
+        info: CameraInfo | None = None
+        depths: dict[int, np.ndarray] = {}
+        pending: dict[int, FeedItem] = {}
+
+        def release(item: FeedItem, log_time_ns: int) -> FeedItem:
+            return FeedItem(max(item.log_time_ns, log_time_ns), item.topic, self._confident(item.message, depths.get(item.message.stamp_ns), info))
+
+        for item in items:
+            msg = item.message
+            if isinstance(msg, CameraInfo):
+                info = msg
+            elif isinstance(msg, DepthFrame):
+                depths[msg.stamp_ns] = msg.depth
+                while len(depths) > self._PENDING_MAX:
+                    del depths[min(depths)]
+                if item.topic in wanted:
+                    yield item
+                for stamp in sorted(pending):
+                    if stamp <= msg.stamp_ns:
+                        yield release(pending.pop(stamp), item.log_time_ns)
+                continue
+            elif isinstance(msg, BodyFrame):
+                if not msg.bodies:  # nobody tracked: nothing to judge, nothing to wait for
+                    yield item
+                elif msg.stamp_ns in depths or (depths and max(depths) > msg.stamp_ns):
+                    yield release(item, item.log_time_ns)
+                else:
+                    pending[msg.stamp_ns] = item
+                    while len(pending) > self._PENDING_MAX:
+                        yield release(pending.pop(min(pending)), item.log_time_ns)
+                continue
+            if item.topic in wanted:
+                yield item
+        for stamp in sorted(pending):
+            yield release(pending.pop(stamp), 0)
+
+    def _confident(self, frame: BodyFrame, depth: np.ndarray | None, info: CameraInfo | None) -> BodyFrame:
+        if info is None or not frame.bodies:
+            return frame
+        lens = lens_coefficients(info.distortion_model, info.distortion)
+        rng = depth_range(info.depth_mode)
+        bodies = [
+            b.model_copy(update={"confidence": infer_confidence(b.positions, depth, info.fx, info.fy, info.cx, info.cy, lens, rng, DEPTH_CHECKED_JOINTS)})
+            for b in frame.bodies
+        ]
+        return frame.model_copy(update={"bodies": bodies})
 
     def frames(self) -> Iterator[FeedFrame]:
         """A pass over the feed frame by frame: each depth frame with the body frame and truth of
@@ -472,7 +620,8 @@ class FeedReader:
             yield done
 
     def close(self) -> None:
-        self._file.close()
+        for part in self._parts:
+            part.close()
 
     def __enter__(self) -> FeedReader:
         return self
@@ -481,9 +630,10 @@ class FeedReader:
         self.close()
 
 
-def open_feed(path: str | os.PathLike, *, cell: str = "cell0") -> FeedReader:
-    """Open and verify a recorded feed; raises :class:`FeedError` naming what is wrong."""
-    return FeedReader(path, cell=cell)
+def open_feed(path: str | os.PathLike, *, cell: str = "cell0", source: str | None = None) -> FeedReader:
+    """Open and verify a recorded feed (an MCAP file or a rosbag2 folder); raises
+    :class:`FeedError` naming what is wrong."""
+    return FeedReader(path, cell=cell, source=source)
 
 
 def summarize_feed(path: str | os.PathLike) -> FeedSummary:
@@ -498,13 +648,15 @@ def measure_decode(reader: FeedReader, repeat: int = 3) -> dict[str, float]:
     over the depth topic: chunk read, CRC, zstd, convert) per frame."""
     from mcap.reader import make_reader
 
-    with open(reader.path, "rb") as f:
-        records = [m for _s, _c, m in make_reader(f).iter_messages(topics=[DEPTH_TOPIC], log_time_order=False)]
+    records = []
+    for part in reader._parts:
+        with open(part.path, "rb") as f:
+            records += [(part, m) for _s, _c, m in make_reader(f).iter_messages(topics=[DEPTH_TOPIC], log_time_order=False)]
     times = []
     for _ in range(repeat):
-        for i, record in enumerate(records):
+        for i, (part, record) in enumerate(records):
             t = time.perf_counter()
-            reader._convert(DEPTH_TOPIC, record, i)
+            reader._convert(part, DEPTH_TOPIC, record, i)
             times.append(time.perf_counter() - t)
     t = time.perf_counter()
     n = sum(1 for _ in reader.items([DEPTH_TOPIC]))

@@ -2,7 +2,9 @@
 
 It writes ``name.partial`` and renames it on a clean close, so a crashed recorder never leaves
 a file under the final name; it refuses to close a recording that lacks a required topic (the
-project writes only complete recordings).
+project writes only complete recordings). Every channel carries the ``offered_qos_profiles``
+metadata rosbag2 records, so ``ros2 bag play`` replays ``/tf_static`` latched
+(:func:`handover.shared.feed.rosbag2.offered_qos_profiles`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from handover.shared.feed.contract import (
     FeedError,
 )
 from handover.shared.feed.msgdefs import msgdef
+from handover.shared.feed.rosbag2 import offered_qos_profiles
 from handover.shared.messages import BodyFrame, CameraInfo, DepthFrame, Message, Truth
 
 
@@ -68,7 +71,7 @@ class FeedWriter:
         if cid is None:
             type_name = FEED_TOPICS[topic]
             sid = self._writer.register_schema(type_name, "ros2msg", msgdef(type_name).encode())
-            cid = self._writer.register_channel(topic, "cdr", sid)
+            cid = self._writer.register_channel(topic, "cdr", sid, metadata={"offered_qos_profiles": offered_qos_profiles(topic)})
             self._channels[topic] = cid
         return cid
 

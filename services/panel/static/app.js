@@ -69,6 +69,13 @@ function renderGrasp(s) {
     el("span", {}, e.probabilities ? fmt(p[i]) : "-"))));
 }
 
+// Stamps are in the run's one time base (the recording's time while a feed is replayed): shown in
+// UTC with milliseconds and the zone named, not in the browser's zone: the same instants as rerun's
+// `stamp` timeline, read the same wherever the page is opened.
+function clockTime(ns) {
+  return new Date(ns / 1e6).toISOString().slice(11, 23) + " UTC";
+}
+
 function renderOperator(s) {
   const t = s.tasker;
   $("operator").textContent = t ? t.operator + (t.paused ? " (paused)" : "") + (t.estopped ? " (E-STOP)" : "") : "no tasker";
@@ -80,7 +87,7 @@ function renderOperator(s) {
     return el("div", { title: c.operator, style: `flex:${Math.max(1, (next - c.stamp_ns) / 1e8)};background:${hue(c.operator)}` });
   }));
   $("timeline-list").replaceChildren(...tl.slice(-30).reverse().map((c) =>
-    el("li", {}, `${new Date(c.stamp_ns / 1e6).toLocaleTimeString()} ${c.operator}` + (c.note ? ` — ${c.note}` : ""))));
+    el("li", {}, `${clockTime(c.stamp_ns)} ${c.operator}` + (c.note ? ` — ${c.note}` : ""))));
   $("predicates").replaceChildren(...Object.entries(t ? t.logical_state : {}).map(([k, v]) => el("span", { class: v ? "true" : "" }, k)));
 }
 
@@ -130,7 +137,7 @@ async function send(action) {
     const r = action === "estop" ? await fetch("/api/estop", { method: "POST" })
       : await fetch("/api/control", { method: "POST", headers: { "Content-Type": "application/json", Authorization: `Bearer ${token}` }, body: JSON.stringify(body) });
     const j = await r.json();
-    out.textContent = r.ok ? `${action}: sent at ${new Date(j.control.stamp_ns / 1e6).toLocaleTimeString()}` + (j.robot_command ? " (and straight to the robot)" : "")
+    out.textContent = r.ok ? `${action}: sent at ${clockTime(j.control.stamp_ns)}` + (j.robot_command ? " (and straight to the robot)" : "")
       : `${action} refused (${r.status}): ${typeof j.detail === "string" ? j.detail : JSON.stringify(j.detail)}`;
     out.dataset.last = r.ok ? action : "refused";
   } catch (err) { out.textContent = `${action} failed: ${err}`; }
