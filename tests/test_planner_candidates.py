@@ -257,3 +257,32 @@ def test_object_size_sets_the_opening_the_depth_and_the_block_obstacle():
     res = p.plan(huge)
     assert not res.ok and all(c.outcome == "in_collision" and "fingers open" in c.detail for c in res.candidates)
     assert "narrower side" in res.advice
+
+
+def test_a_finger_on_the_faces_the_gripper_closes_on_refuses_the_grasp():
+    # a fingertip on the block's face, across the closing axis: the open gripper clears it (its
+    # fingers are 4 cm out), the closing pads would sweep into it
+    from handover.services.planner.candidates import closing_touch, opening
+    from handover.shared import taxonomy
+
+    req, res = _feasible_request()
+    k = res.chosen
+    planner = Planner()
+    block = planner.block(req)
+    ty, tz, Tg, Ts = candidate_poses(planner.base_grasp(req), planner.settings.standoff_m)[k]
+    across = opening(Tg, block) - taxonomy.GRASP_CLEARANCE
+    assert across < 0.05  # room for the fingertip between the face and the open finger
+    tip = Tg[:3, 3] + Tg[:3, 1] * (across / 2 + 0.04) / 2
+    touched = req.model_copy(update={"obstacles": list(req.obstacles) + [Sphere(name="fingers", center=tuple(tip), radius=0.002)]})
+    scene = build_scene(list(touched.obstacles), planner.settings.padding_m, _camera(touched), np.array(req.object_pose.position))
+    assert not scene.gripper_grasp.touches(Tg, 0.08)  # the open gripper alone clears it
+    w = closing_touch(scene.gripper_grasp, Tg, across, 0.08)
+    assert w is not None and across <= w < 0.08
+    out = evaluate(Candidate(k, ty, tz, Tg, Ts), np.array(req.q_start), IKSolver(seed=0), scene, block=block)
+    assert out.outcome == "in_collision" and "closing fingers" in out.detail
+    # the same finger behind the block, off the closing path, leaves the grasp as it was
+    behind = Tg[:3, 3] + Tg[:3, 2] * (taxonomy.extent_along(block[0], block[1], Tg[:3, 2]) + 0.03)
+    clear = req.model_copy(update={"obstacles": list(req.obstacles) + [Sphere(name="fingers", center=tuple(behind), radius=0.004)]})
+    scene = build_scene(list(clear.obstacles), planner.settings.padding_m, _camera(clear), np.array(req.object_pose.position))
+    assert closing_touch(scene.gripper_grasp, Tg, across, 0.08) is None
+    assert evaluate(Candidate(k, ty, tz, Tg, Ts), np.array(req.q_start), IKSolver(seed=0), scene, block=block).outcome == "ok"

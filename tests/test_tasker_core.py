@@ -60,9 +60,12 @@ def planner():
 class Hand:
     """One scripted hand: where its wrist is, what it does, whether perception sees it."""
 
-    def __init__(self, side="right", label="on-open-palm", wrist=WRIST, visible=True, block_there=True, measured=True):
+    def __init__(self, side="right", label="on-open-palm", wrist=WRIST, visible=True, block_there=True, measured=True,
+                 measured_size=0.04):
         self.side, self.label, self.wrist = side, label, np.array(wrist, dtype=float)
         self.visible, self.block_there, self.measured = visible, block_there, measured
+        self.measured_size = measured_size
+        """Edge (m) of the cube the classifier measures; the true block is a 4 cm cube."""
 
     def frames(self):
         T = np.eye(4)
@@ -78,8 +81,8 @@ class Hand:
         if holding:
             B = T.copy()
             B[:3, 3] = self.wrist + PALM_UP @ np.array(CANONICAL_FRAMES[self.label].nominal_center)
-            if self.measured:  # the classifier measured a 4 cm block where the class puts it, no finger in view
-                est = est.model_copy(update={"object_pose": matrix_pose(B), "object_size": (0.04, 0.04, 0.04),
+            if self.measured:  # the classifier measured the block where the class puts it, no finger in view
+                est = est.model_copy(update={"object_pose": matrix_pose(B), "object_size": (self.measured_size,) * 3,
                                              "object_sigma_m": 0.003, "object_points": 400, "hand_points": []})
             if self.block_there:
                 obj = tuple(B[:3, 3]) + tuple(matrix_pose(B).orientation)
@@ -396,9 +399,11 @@ def test_a_gripper_closing_on_nothing_opens_and_recovers(planner):
     hand = Hand(block_there=False)  # perception says a block; there is none between the fingers
     w = World(planner, [hand])
     assert w.run(10.0, until=lambda w: "open gripper" in w.ops())
-    # the close was guarded: the fingers stopped at the block's width less the margin, not at 0
+    # the close was guarded: the fingers stopped at the block's width less the margin, then (the
+    # block still between them as perceived) closed on to reclose_m, and held nothing
     closes = [c.gripper_width for _, c in w.commands if _closes(c)]
-    assert closes and min(closes) > 0.01
+    s = TaskerSettings()
+    assert closes[:2] == [pytest.approx(0.04 - s.close_margin_m, abs=0.004), s.reclose_m]
     ops = w.ops()
     i = ops.index("open gripper")
     assert ops[i - 1] == "grasp object"
@@ -622,6 +627,24 @@ def test_the_fingers_close_when_the_block_is_between_them(planner):
     close = next(c for _, c in w.commands if _closes(c))
     s = TaskerSettings()
     assert close.gripper_width == pytest.approx(s.block_size_m - s.close_margin_m, abs=0.004)
+
+
+def test_a_block_narrower_than_measured_is_closed_on_and_held(planner):
+    # measured 7 cm, truly 4 cm: the guarded close (to 5.5 cm) stops on nothing with the block
+    # still between the fingers, and the fingers close on until they hold it
+    w = World(planner, [Hand(measured_size=0.07)])
+    assert w.run(15.0, until=lambda w: w.sim.holding)
+    closes = [c.gripper_width for _, c in w.commands if _closes(c)]
+    s = TaskerSettings()
+    assert closes[:2] == [pytest.approx(0.07 - s.close_margin_m, abs=0.004), s.reclose_m]
+    assert w.sim.width == pytest.approx(0.04, abs=1e-3) and "open gripper" not in w.ops()
+
+
+def test_without_the_second_close_a_block_narrower_than_measured_is_missed(planner):
+    w = World(planner, [Hand(measured_size=0.07)], TaskerSettings(reclose_m=0.08))
+    assert w.run(15.0, until=lambda w: "open gripper" in w.ops())
+    assert not w.sim.holding
+    assert all(c.gripper_width == pytest.approx(0.055, abs=0.004) for _, c in w.commands if _closes(c))
 
 
 def test_stale_perception_near_the_person_plans_no_way_out(planner):

@@ -43,7 +43,8 @@ Base grasp per method (the paper's three methods):
 
 Feasibility, in :func:`evaluate`: grasp and standoff both need an IK solution that is
 collision-free (the grasp against the scene without the block, the gripper open; the standoff
-against the full scene) and that does not block the camera's line of sight to the block. IK
+against the full scene) and that does not block the camera's line of sight to the block; with
+the block known, the fingers closing onto it from the opening must not touch the scene either. IK
 keeps trying seeds while solutions are refused, so ``in_collision`` means every solution found
 touched something, and ``no_ik`` that none was found.
 """
@@ -258,6 +259,28 @@ def opening(grasp: np.ndarray, block: tuple[np.ndarray, np.ndarray] | None) -> f
     return taxonomy.extent_along(R, size, grasp[:3, 1]) + taxonomy.GRASP_CLEARANCE
 
 
+SWEEP_STEP_M = 0.01
+"""Widths between two tests of the closing sweep (m): the Franka's fingers are ~2 cm tall along
+the approach and a finger point is a sphere of ~1.3 cm padded radius, so a 1 cm step misses none."""
+
+
+def closing_touch(gripper, grasp: np.ndarray, across: float, width: float, step: float = SWEEP_STEP_M) -> float | None:
+    """The widest opening at which the gripper at ``grasp``, closing from ``width`` onto a block
+    ``across`` m wide along its closing axis, touches ``gripper``'s obstacles (the scene without
+    the block), or None when the whole sweep is clear. The open gripper is tested by the caller;
+    this tests the widths between, down to the pads on the block's faces, where the fingers of a
+    person holding the block on those faces are."""
+    lo = max(across, 0.0)
+    if lo >= width:
+        return None
+    n = max(1, math.ceil((width - lo) / step))
+    for k in range(1, n + 1):  # from just inside the opening down to the faces
+        w = max(lo, width - k * (width - lo) / n)
+        if gripper.touches(grasp, w):
+            return w
+    return None
+
+
 def evaluate(cand: Candidate, q_start: np.ndarray, ik: IKSolver, scene: PlanScene,
              width: float = GRIPPER_WIDTH_MAX, block: tuple[np.ndarray, np.ndarray] | None = None) -> Candidate:
     """Decide a candidate's feasibility in place (IK, collision, occlusion); returns it.
@@ -266,7 +289,14 @@ def evaluate(cand: Candidate, q_start: np.ndarray, ik: IKSolver, scene: PlanScen
     before it moves in (services/tasker/operators.grasp_object), so the full opening by
     default. With ``block`` known, a candidate whose closing axis crosses more block than the
     fingers open around (with clearance) is refused first: the pads would land on the block.
-    The gripper alone is tested next at both poses: if it touches the scene, no IK can help."""
+    The gripper alone is tested next at both poses: if it touches the scene, no IK can help.
+    With the block known, so are its fingers closing from the opening onto the block
+    (:func:`closing_touch`): the open gripper may clear fingers that lie on the faces it closes
+    on, and the closing pads would then sweep into them. On the closed-loop bench (seed 0, 100
+    attentive trials) that was how the pinch-top contacts came: five of them touched the distal
+    segments of the person's fingers 2.2-2.8 cm either side of the TCP as the fingers closed,
+    and in four of those the hand as perceived was inside the closing gripper too (docs/bench.md,
+    session 26)."""
     cand.opening = opening(cand.grasp, block)
     across = cand.opening - taxonomy.GRASP_CLEARANCE
     if block is not None and across + taxonomy.GRASP_MIN_CLEARANCE > GRIPPER_WIDTH_MAX + 1e-9:
@@ -279,6 +309,13 @@ def evaluate(cand: Candidate, q_start: np.ndarray, ik: IKSolver, scene: PlanScen
         cand.outcome, cand.detail = IN_COLLISION, "grasp: the gripper itself touches the scene at the grasp pose"
         cand.extra["pose"] = cand.grasp
         return cand
+    if block is not None:
+        w = closing_touch(scene.gripper_grasp, cand.grasp, across, width)
+        if w is not None:
+            cand.outcome = IN_COLLISION
+            cand.detail = f"grasp: the closing fingers touch the scene at {w:.3f} m open"
+            cand.extra["pose"], cand.extra["width"] = cand.grasp, w
+            return cand
     if scene.gripper_full.touches(cand.standoff, width):
         cand.outcome, cand.detail = IN_COLLISION, "standoff: the gripper itself touches the scene at the standoff"
         cand.extra["pose"] = cand.standoff
@@ -362,7 +399,7 @@ def blame(cands: list[Candidate], groups: dict) -> None:
             g = groups.get(name)
             if g is None:
                 continue
-            if pose is not None and g.gripper.touches(pose, GRIPPER_WIDTH_MAX):
+            if pose is not None and g.gripper.touches(pose, c.extra.get("width", GRIPPER_WIDTH_MAX)):
                 c.blocked_by = name
                 break
             if any(g.arm.collides(q, GRIPPER_WIDTH_MAX) for q in qs):

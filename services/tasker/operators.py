@@ -146,7 +146,11 @@ def grasp_object(x: Executive) -> Status:
     a block that is not where perception put it is missed, and the fingers stop short of the
     person's fingers behind it. The margin shortens the sweep; it does not make up for a block
     placed wrong (bench, seed 0, 100 attentive trials, with it and the finger obstacles: 6 of
-    the 15 first touches still came as the fingers closed, on blocks misplaced by up to 3.6 cm)."""
+    the 15 first touches still came as the fingers closed, on blocks misplaced by up to 3.6 cm).
+    Where the fingers stop at that width on nothing and perception still puts the block between
+    them, they close on to ``reclose_m``: the block was narrower than measured (the box fit
+    overestimates it by up to 3.5 cm where it takes in the fingers beside it), and without this
+    every attempt on such a hand missed the same way until the trial timed out."""
     goal = x.goal
     if goal is None:
         return FAILED
@@ -190,6 +194,14 @@ def grasp_object(x: Executive) -> Status:
     x.note = "grasp: closing"
     x.close_target = target
     if x.grip(target) is not DONE:
+        return RUNNING
+    if not x.robot.gripper_holding and target > x.s.reclose_m + 1e-3 and x.block_between():
+        # Stopped at the guarded width on nothing, with the block still between the fingers as
+        # perceived now: the block is narrower than measured (the box fit takes in the fingers
+        # along its faces), so close on; nothing but the block is between the pads.
+        x.note = "grasp: closing on: the block is narrower than measured"
+        x.close_target = x.s.reclose_m
+        x.grip(x.s.reclose_m)
         return RUNNING
     goal.grasped = True
     if x.robot.gripper_holding:
