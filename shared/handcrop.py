@@ -329,6 +329,12 @@ def crop_hand(
     pts[:, 0] = (cols + np.float32(u0 - cx)) * np.float32(1.0 / fx) * zz - np.float32(x)
     pts[:, 1] = (rows + np.float32(v0 - cy)) * np.float32(1.0 / fy) * zz - np.float32(y)
     pts[:, 2] = zz - np.float32(z)
+    return _kept(pts, center, radius, n_points, rng, min_points, box)
+
+
+def _kept(pts, center, radius, n_points, rng, min_points, box) -> HandCrop:
+    """The crop's last step, with or without a lens: the points (relative to the hand) inside the
+    sphere, refused when too few, else resampled to ``n_points``."""
     keep = np.einsum("ij,ij->i", pts, pts) <= np.float32(radius * radius)
     pts = pts[keep]
     if len(pts) < min_points:
@@ -359,10 +365,4 @@ def _crop_lens(depth, fx, fy, cx, cy, center, radius, n_points, rng, min_points,
     pts[:, 0] = rx[v0:v1, u0:u1][valid] * zz - np.float32(x)
     pts[:, 1] = ry[v0:v1, u0:u1][valid] * zz - np.float32(y)
     pts[:, 2] = zz - np.float32(z)
-    keep = np.einsum("ij,ij->i", pts, pts) <= np.float32(radius * radius)
-    pts = pts[keep]
-    if len(pts) < min_points:
-        return HandCrop("too_few_points", f"{len(pts)} valid points within {radius:.2f} m of the hand (need {min_points})", pts, None, center.astype(np.float32), box)
-    if rng is None:
-        rng = np.random.default_rng(0)
-    return HandCrop("ok", "", pts, resample(pts, n_points, rng), center.astype(np.float32), box)
+    return _kept(pts, center, radius, n_points, rng, min_points, box)
