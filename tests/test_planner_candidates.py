@@ -286,3 +286,29 @@ def test_a_finger_on_the_faces_the_gripper_closes_on_refuses_the_grasp():
     scene = build_scene(list(clear.obstacles), planner.settings.padding_m, _camera(clear), np.array(req.object_pose.position))
     assert closing_touch(scene.gripper_grasp, Tg, across, 0.08) is None
     assert evaluate(Candidate(k, ty, tz, Tg, Ts), np.array(req.q_start), IKSolver(seed=0), scene, block=block).outcome == "ok"
+
+
+def test_the_gripper_check_answers_as_fresh_gripper_objects_do():
+    # GripperCheck moves nine prebuilt coal objects and skips parts whose bounding sphere meets
+    # no obstacle's box; the answer must be that of the gripper's shapes built anew at the pose
+    import coal
+
+    from handover.shared.panda import gripper_collision_objects
+
+    req, _ = _feasible_request()
+    planner = Planner()
+    scene = build_scene(list(req.obstacles), planner.settings.padding_m, _camera(req), np.array(req.object_pose.position))
+    check = scene.gripper_grasp
+    base = planner.base_grasp(req)
+    rng = np.random.default_rng(4)
+    hits = 0
+    for k in range(300):
+        T = base @ candidate_poses(np.eye(4), 0.1)[k % 10][2]
+        T = T.copy()
+        T[:3, 3] += rng.normal(0, 0.03, 3)
+        width = float(rng.uniform(0, 0.08))
+        ref = any(coal.collide(part, obj, coal.CollisionRequest(), coal.CollisionResult())
+                  for part in gripper_collision_objects(T, width) for obj in check._objects)
+        assert check.touches(T, width) == ref
+        hits += ref
+    assert 10 < hits < 290  # both answers were tested

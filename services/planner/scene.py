@@ -30,7 +30,7 @@ import coal
 
 from handover.shared.geometry import pose_matrix
 from handover.shared.messages import Box, Capsule, Cylinder, Obstacle, Sphere
-from handover.shared.panda import CollisionScene, gripper_collision_objects, obstacle_shapes
+from handover.shared.panda import GRIPPER_WIDTH_MAX, GRIPPER_WIDTH_MIN, CollisionScene, load_panda, obstacle_shapes
 
 BLOCK = "block"
 """Obstacle name of the object being handed over."""
@@ -69,17 +69,45 @@ class GripperCheck:
         for obj in self._objects:
             obj.computeAABB()
         self._request = coal.CollisionRequest()
+        # The gripper's parts, built once and moved for each test: building nine coal objects
+        # per test was half of a grasp request that found nothing to plan (a profile of 40
+        # refused lifting requests), and a planner asks thousands of tests a second.
+        gripper = load_panda().gripper
+        self._parts = [coal.CollisionObject(shape.geometry) for shape in gripper]
+        self._R0 = np.stack([shape.closed[:3, :3] for shape in gripper])  # (parts, 3, 3) in the TCP frame, closed
+        self._t0 = np.stack([shape.closed[:3, 3] for shape in gripper])
+        self._slide = np.stack([shape.slide for shape in gripper])
+        self._centre = np.stack([shape.center for shape in gripper])
+        self._radius = np.array([shape.radius for shape in gripper])[:, None, None]
+        boxes = [obj.getAABB() for obj in self._objects]
+        self._lo = np.array([b.min_ for b in boxes]).reshape(1, -1, 3)
+        self._hi = np.array([b.max_ for b in boxes]).reshape(1, -1, 3)
 
     def touches(self, T_tcp: np.ndarray, width: float) -> bool:
-        """True when the gripper with its TCP at T_tcp, open to ``width``, touches an obstacle."""
+        """True when the gripper with its TCP at T_tcp, open to ``width``, touches an obstacle.
+        A part whose bounding sphere meets no obstacle's box is not tested further."""
+        T = np.asarray(T_tcp, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"T_tcp must be a finite 4x4 transform, got shape {T.shape}")
+        w = float(width)
+        if not (GRIPPER_WIDTH_MIN <= w <= GRIPPER_WIDTH_MAX):
+            raise ValueError(f"gripper width must be in [{GRIPPER_WIDTH_MIN}, {GRIPPER_WIDTH_MAX}] m, got {w}")
+        if not self._objects:
+            return False
+        R, p = T[:3, :3], T[:3, 3]
+        Rl = R @ self._R0  # every part's pose in one go
+        tl = (self._t0 + w * self._slide) @ R.T + p
+        c = np.einsum("kij,kj->ki", Rl, self._centre) + tl
+        near = np.all((c[:, None, :] + self._radius >= self._lo) & (c[:, None, :] - self._radius <= self._hi), axis=2)
         request = self._request
-        for part in gripper_collision_objects(T_tcp, width):
+        for k in np.flatnonzero(near.any(axis=1)):
+            part = self._parts[k]
+            part.setTransform(coal.Transform3s(np.ascontiguousarray(Rl[k]), tl[k]))
             part.computeAABB()
             box = part.getAABB()
-            for obj in self._objects:
-                if not box.overlap(obj.getAABB()):
-                    continue
-                if coal.collide(part, obj, request, coal.CollisionResult()):
+            for i in np.flatnonzero(near[k]):
+                obj = self._objects[i]
+                if box.overlap(obj.getAABB()) and coal.collide(part, obj, request, coal.CollisionResult()):
                     return True
         return False
 
