@@ -1,5 +1,5 @@
-# The README's two commands: `make demo` runs the system on the bundled recording,
-# `make test` runs every test. Both set up what they need on a fresh clone.
+# The README's two commands: `make demo` runs the closed loop (simulated persons hand blocks to
+# the services over Zenoh), `make test` runs every test. Both set up what they need on a fresh clone.
 
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -30,9 +30,10 @@ system-deps:
 test: setup system-deps
 	$(PY) -m pytest
 
-# A whole handover: the scenario is recorded into the cache on first use (seconds), then replayed.
+# Whole handovers through the deployed processes: two simulated persons each present a block, the
+# robot takes it, the person lets go (about 40 s). `handover demo` alone replays the bundled recording.
 demo: setup
-	$(VENV)/bin/handover demo --scenario present-on-open-palm
+	$(VENV)/bin/handover demo --closed-loop
 
 # The README's quick pictures, made anew: the panel in Chromium (the browser test writes its
 # screenshot here) and one simulated sample per class. The tests never write into docs/.

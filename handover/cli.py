@@ -264,11 +264,18 @@ def status(
 
 @app.command()
 def demo(
+    closed_loop: Annotated[
+        bool, typer.Option("--closed-loop", help="The closed loop instead of a recording: simulated persons present blocks "
+                           "and react to the robot (the services over Zenoh take each block, the person lets go, the next "
+                           "one offers another). `make demo` runs this.")
+    ] = False,
+    trials: Annotated[Optional[int], typer.Option(help="--closed-loop: how many persons, one after another (default 2).")] = None,
     scenario: Annotated[
         Optional[str], typer.Option(help="Replay a generated scenario (`handover world scenarios`), recorded on first use into the cache.")
     ] = None,
     feed: Annotated[Optional[Path], typer.Option(help="Replay this recording (default: the bundled data/hold-pinch-side.mcap).")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of a generated scenario.")] = 0,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of a generated scenario, or of the closed loop's persons (default 0; "
+                                                "closed loop: 1, whose first person is taken).")] = None,
     loop: Annotated[bool, typer.Option("--loop", help="Replay forever (Ctrl-C stops).")] = False,
     rrd: Annotated[Optional[Path], typer.Option(help="Where the rerun recording goes (default: in the cache).")] = None,
     no_telemetry: Annotated[bool, typer.Option("--no-telemetry", help="No rerun recording.")] = False,
@@ -276,13 +283,29 @@ def demo(
     cell: CellOpt = None,
     base_port: PortOpt = None,
 ) -> None:
-    """Run the whole system on a recording: every service on loopback, the feed replayed at 30 fps.
+    """Run the whole system: every service on loopback, on a recording (the default: the bundled one, replayed at 30 fps) or in the closed loop (--closed-loop).
 
-    Prints the panel's URL and the .rrd path, what the classifier and the executive do while the recording plays, and at the end the trial table.
+    Prints the panel's URL and the .rrd path, what the classifier and the executive do, and at the end the trial table. Why the recording stays the default: it is the regression artefact (the same frames every run) and what `handover demo` has always meant to scripts; the closed loop is one flag away, and is what `make demo` shows.
     """
-    from handover.demo import run_demo
+    from handover.demo import run_closed_loop, run_demo
     from handover.world.episodes import SCENARIOS
 
+    if closed_loop:
+        replay_only = {"--scenario": scenario is not None, "--feed": feed is not None, "--loop": loop, "--settle": settle is not None}
+        given = [flag for flag, on in replay_only.items() if on]
+        if given:
+            raise typer.BadParameter(f"{', '.join(given)} {'replays' if len(given) == 1 else 'replay'} a recording; --closed-loop plays the simulated persons instead",
+                                     param_hint="--closed-loop")
+        if trials is not None and not 1 <= trials <= 100:
+            raise typer.BadParameter(f"{trials}: expected 1 to 100 persons", param_hint="--trials")
+        _configure_logging()
+        from handover.demo import CLOSED_LOOP_SEED, CLOSED_LOOP_TRIALS
+
+        run_closed_loop(_settings(cell, base_port), trials or CLOSED_LOOP_TRIALS, stdout(), stop_on_signals(),
+                        seed=CLOSED_LOOP_SEED if seed is None else seed, rrd=rrd, telemetry=not no_telemetry)
+        return
+    if trials is not None:
+        raise typer.BadParameter("--trials counts the closed loop's persons: give --closed-loop with it", param_hint="--trials")
     if scenario is not None and scenario not in SCENARIOS:
         raise typer.BadParameter(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}", param_hint="--scenario")
     if feed is not None and not feed.is_file():
@@ -291,7 +314,7 @@ def demo(
         raise typer.BadParameter("give --feed or --scenario, not both")
     _configure_logging()
     run_demo(
-        _settings(cell, base_port), scenario, feed, seed, loop, stdout(), stop_on_signals(),
+        _settings(cell, base_port), scenario, feed, 0 if seed is None else seed, loop, stdout(), stop_on_signals(),
         rrd=rrd, telemetry=not no_telemetry, settle_s=settle,
     )
 

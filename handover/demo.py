@@ -1,6 +1,22 @@
-"""``handover demo``: the whole system on a recording, watched through the panel and rerun.
+"""``handover demo``: the whole system on a recording or in the closed loop, watched through the
+panel and rerun.
 
-Composition only (no service is imported): it starts a rerun gRPC proxy that saves the run's one
+Two demos. The replay (the default, :func:`run_demo`) plays a recording: the bundled one, the
+regression artefact whose every run sees the same frames, or a generated scenario. A recording
+cannot answer the robot: once the robot takes the block the recorded hand still shows it. The
+closed loop (``--closed-loop``, :func:`run_closed_loop`, what ``make demo`` runs) plays the
+bench's simulated persons instead (:mod:`handover.world_player`, shared with ``handover bench
+--distributed``): planner, classifier, robot_sim, tasker and panel run as processes, this
+process stands in for the camera and the person, each person presents a block, the services
+over Zenoh take it, the person lets go and walks off, and the next one offers another. Its
+persons are fixed (:data:`CLOSED_LOOP_SEED`, :data:`CLOSED_LOOP_FIRST`), its panel keeps this
+run's trials only, and it ends by itself after ``--trials`` persons (each at most
+:data:`CLOSED_LOOP_MAX_TRIAL_S`), printing the panel's trial table and each person's outcome as
+the distributed bench scores it. Why a flag and not the default: scripts and the
+installed-package check run ``handover demo`` on the bundled recording, and the replay options
+(``--scenario``, ``--feed``, ``--loop``, ``--settle``) mean nothing to the closed loop.
+
+The replay: composition only (no service is imported): it starts a rerun gRPC proxy that saves the run's one
 recording, starts every service through the launcher with the replay pointed at the recording,
 telemetry pointed at the proxy and a panel token it knows, then reads the system through the
 panel's own API, as a person at the page would. It prints the panel URL (with the token in the
@@ -8,6 +24,9 @@ fragment, so the page's buttons work) and the .rrd path, a line a second (feed, 
 robot), and at the end the trial table from ``/api/trials`` and the classifier's agreement with
 the recording's truth. It stops when the recording ends and the executive has closed its trial
 (or after ``settle_s``), unless looping; Ctrl-C stops it any time.
+
+The closed loop does the same with the world player in camera_replay's place: it streams what
+it publishes as the camera (depth, camera pose, bodies) to the same proxy under ``world``.
 
 Why a proxy, not a file per service: every process streams to the proxy, so the run is one
 .rrd with one recording id. The proxy writes a stream without an index; at the end the demo
@@ -185,11 +204,62 @@ def _check_inputs(feed: Path, settings: Settings) -> None:
     GraspModel.load(settings.classifier.model or DEFAULT_MODEL)
 
 
+def _panel_env(settings: Settings) -> tuple[str, str, dict[str, str]]:
+    """(panel URL, bearer token, the children's panel variables): the configured port if free."""
+    token = settings.panel.token or uuid.uuid4().hex
+    port = settings.panel.port if _port_free(settings.panel.port, settings.panel.host) else free_port()
+    host = settings.panel.host if settings.panel.host not in ("0.0.0.0", "::") else "127.0.0.1"
+    return f"http://{host}:{port}/", token, {"HANDOVER_PANEL__TOKEN": token, "HANDOVER_PANEL__PORT": str(port)}
+
+
+def _open_proxy(settings: Settings, rid: str, rrd: Path | None, loop: bool, console: Console) -> tuple[RerunProxy | None, Path | None, dict]:
+    """The run's rerun proxy, where its .rrd goes and the children's telemetry variables; no
+    proxy (sink off) when rerun-sdk is not installed."""
+    if importlib.util.find_spec("rerun") is None:
+        # rerun-sdk is the `telemetry` extra (pip install 'handover[telemetry]'): a plain install runs without it
+        console.print("[yellow]rerun-sdk is not installed (pip install 'handover[telemetry]'): running without telemetry[/]")
+        return None, None, {"HANDOVER_TELEMETRY__SINK": "off"}
+    from handover.world.episodes import cache_dir
+
+    rrd = (rrd or cache_dir() / "runs" / f"{rid}.rrd").resolve()
+    proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), free_port(), memory_limit=LOOP_RRD_LIMIT if loop else None)
+    if not proxy.ready():
+        proxy.stop()
+        raise RuntimeError("the rerun gRPC proxy did not start")
+    return proxy, rrd, {"HANDOVER_TELEMETRY__SINK": "grpc", "HANDOVER_TELEMETRY__URL": proxy.url,
+                        "HANDOVER_TELEMETRY__RECORDING_ID": rid,
+                        "HANDOVER_TELEMETRY__APPLICATION_ID": settings.telemetry.application_id,
+                        "HANDOVER_TELEMETRY__VIEWER_URL": proxy.url}
+
+
+def _close_proxy(proxy: RerunProxy | None) -> None:
+    if proxy is not None:
+        time.sleep(0.5)  # the last batches
+        proxy.download()  # bounded (--loop): what the proxy holds; unbounded: nothing to do
+        proxy.stop()
+
+
+def _announce(console: Console, panel_url: str, token: str, proxy: RerunProxy | None, rid: str, rrd: Path | None) -> None:
+    console.print(f"panel: [bold]{panel_url}#token={token}[/]  (bearer token {token})")
+    if proxy is not None:
+        console.print(f"rerun: recording {rid} -> {rrd}  (live: rerun --connect {proxy.url})")
+
+
+def _finish_rrd(console: Console, proxy: RerunProxy | None, rrd: Path | None, settings: Settings, rid: str) -> None:
+    if proxy is not None:
+        finalize_rrd(proxy.raw, rrd, settings.telemetry.application_id, rid)
+        console.print(f"rerun recording: [bold]{rrd}[/]  (open: rerun {rrd} {rrd.with_suffix('.rbl')})")
+
+
+def _new_recording_id() -> str:
+    return f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
+
+
 def run_demo(
     settings: Settings, scenario: str | None, feed: Path | None, seed: int, loop: bool, console: Console, stop: threading.Event,
     *, rrd: Path | None = None, telemetry: bool = True, settle_s: float | None = None, start_timeout_s: float = 90.0,
 ) -> dict:
-    """Run the system on a recording until it ends (or ``stop``); the run's summary.
+    """Replay a recording through the system until it ends (or ``stop``); the run's summary.
 
     ``scenario=None`` and ``feed=None``: the bundled recording. ``rrd``: where the recording goes
     (default: ``<cache>/runs/<recording id>.rrd``). ``settle_s``: how long after the recording
@@ -197,11 +267,8 @@ def run_demo(
     logging.getLogger("httpx").setLevel(logging.WARNING)  # not a line per status poll
     path = _feed_path(scenario, feed, seed, console).resolve()
     _check_inputs(path, settings)
-    rid = f"demo-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
-    token = settings.panel.token or uuid.uuid4().hex
-    port = settings.panel.port if _port_free(settings.panel.port, settings.panel.host) else free_port()
-    host = settings.panel.host if settings.panel.host not in ("0.0.0.0", "::") else "127.0.0.1"
-    panel_url = f"http://{host}:{port}/"
+    rid = _new_recording_id()
+    panel_url, token, panel_env = _panel_env(settings)
     env = {
         "HANDOVER_REPLAY__FILE": str(path),
         "HANDOVER_REPLAY__LOOP": "true" if loop else "false",
@@ -210,25 +277,14 @@ def run_demo(
         "HANDOVER_REPLAY__START_DELAY_S": os.environ.get("HANDOVER_REPLAY__START_DELAY_S", "2.0"),
         # the first frames of a short recording must reach a classifier and an executive that are up
         "HANDOVER_REPLAY__AWAIT_SERVICES": '["classifier", "tasker", "robot_sim", "planner"]',
-        "HANDOVER_PANEL__TOKEN": token,
-        "HANDOVER_PANEL__PORT": str(port),
+        **panel_env,
         "HANDOVER_TELEMETRY__SINK": "off",
     }
     proxy = None
-    if telemetry and importlib.util.find_spec("rerun") is None:
-        # rerun-sdk is the `telemetry` extra (pip install 'handover[telemetry]'): a plain install runs without it
-        console.print("[yellow]rerun-sdk is not installed (pip install 'handover[telemetry]'): running without telemetry[/]")
-        telemetry = False
     if telemetry:
-        from handover.world.episodes import cache_dir
-
-        rrd = (rrd or cache_dir() / "runs" / f"{rid}.rrd").resolve()
-        proxy = RerunProxy(rrd.with_suffix(".stream.rrd"), free_port(), memory_limit=LOOP_RRD_LIMIT if loop else None)
-        if not proxy.ready():
-            raise RuntimeError("the rerun gRPC proxy did not start")
-        env.update(HANDOVER_TELEMETRY__SINK="grpc", HANDOVER_TELEMETRY__URL=proxy.url, HANDOVER_TELEMETRY__RECORDING_ID=rid,
-                   HANDOVER_TELEMETRY__APPLICATION_ID=settings.telemetry.application_id,
-                   HANDOVER_TELEMETRY__VIEWER_URL=proxy.url)
+        proxy, rrd, tel_env = _open_proxy(settings, rid, rrd, loop, console)
+        env.update(tel_env)
+    telemetry = proxy is not None
     launcher = Launcher(settings, env=env)
     runner = supervise(launcher, stop)
     console.print(f"[bold]handover demo[/]: replaying {path}")
@@ -250,9 +306,7 @@ def run_demo(
                 console.print(f"[red]{e}[/]")
             if not wait_for(lambda: _ok(http, "/healthz") or stop.is_set(), 30, 0.2):
                 console.print("[red]the panel does not answer[/]")
-            console.print(f"panel: [bold]{panel_url}#token={token}[/]  (bearer token {token})")
-            if telemetry:
-                console.print(f"rerun: recording {rid} -> {rrd}  (live: rerun --connect {proxy.url})")
+            _announce(console, panel_url, token, proxy, rid, rrd)
             finished_at = None
             trials_at_end = None
             settle = settle_s if settle_s is not None else settings.tasker.hand_gone_s + 3.0
@@ -274,18 +328,157 @@ def run_demo(
         http.close()
         stop.set()
         runner.join(timeout=20)
-        if proxy is not None:
-            time.sleep(0.5)  # the last batches
-            proxy.download()  # bounded (--loop): what the proxy holds; unbounded: nothing to do
-            proxy.stop()
+        _close_proxy(proxy)
     summary["trials"] = trials
     summary["agreement"] = _agreement(truth, seen)
     _print_trials(console, trials)
     _print_agreement(console, summary["agreement"], path)
-    if telemetry:
-        finalize_rrd(proxy.raw, rrd, settings.telemetry.application_id, rid)
-        console.print(f"rerun recording: [bold]{rrd}[/]  (open: rerun {rrd} {rrd.with_suffix('.rbl')})")
+    _finish_rrd(console, proxy, rrd, settings, rid)
     return summary
+
+
+CLOSED_LOOP_SERVICES = ("planner", "classifier", "robot_sim", "tasker", "panel")
+"""The closed loop's processes: the world player in this process stands in for camera_replay."""
+CLOSED_LOOP_SEED = 1
+CLOSED_LOOP_FIRST = 0
+"""The persons of the closed-loop demo: attentive trials 0, 1, ... of seed 1 (an on-open-palm
+offer, then a pinch-bottom one). Chosen on this code so that the first handover shows the loop
+working, not the planner's luck: through the processes both were taken in every run tried, and
+the lockstep bench takes them too. (The third, a pinch-top offer, is often not: the demo shows
+what the system does, failures included.)"""
+CLOSED_LOOP_TRIALS = 2
+"""Persons by default: one handover, then the next person offering another block, within a
+minute on two cores."""
+CLOSED_LOOP_MAX_TRIAL_S = 20.0
+"""The executive's trial timeout in the demo (a handover here takes 5 to 12 s): a failing trial
+ends the demo within its minute, not after the bench's 40 s."""
+
+
+def run_closed_loop(
+    settings: Settings, trials: int, console: Console, stop: threading.Event, *, seed: int = CLOSED_LOOP_SEED,
+    first: int = CLOSED_LOOP_FIRST, rrd: Path | None = None, telemetry: bool = True, start_timeout_s: float = 90.0,
+    max_trial_s: float = CLOSED_LOOP_MAX_TRIAL_S,
+) -> dict:
+    """The closed loop through the deployed processes: ``trials`` simulated persons (attentive,
+    ``seed``, trials ``first`` on) each present a block to the planner, classifier, robot_sim and
+    tasker over Zenoh, let go once the robot holds it, and the next one steps up; the panel and
+    rerun watch. Returns the summary: the world's rows (``handover.bench.result_row``) and the
+    panel's ``/api/trials``."""
+    from handover.bench import BenchOptions, jobs
+    from handover.services.classifier.model import DEFAULT_MODEL, GraspModel
+    from handover.shared.telemetry import open_telemetry
+    from handover.world_player import WorldPlayer
+
+    if trials < 1:
+        raise ValueError(f"trials must be at least 1, not {trials}")
+    logging.getLogger("httpx").setLevel(logging.WARNING)
+    GraspModel.load(settings.classifier.model or DEFAULT_MODEL)  # a missing model fails here, naming the path
+    options = BenchOptions(max_trial_s=max_trial_s)
+    rid = _new_recording_id()
+    panel_url, token, panel_env = _panel_env(settings)
+    tasker = settings.tasker.model_copy(update={"trial_timeout_s": max_trial_s, "scenario": "closed-loop"})
+    # the trial table is this run's: the panel keeps its trials in memory, not in the cell's ledger
+    env = {**panel_env, "HANDOVER_PANEL__TRIALS_DB": ":memory:", "HANDOVER_TASKER": tasker.model_dump_json(),
+           "HANDOVER_TELEMETRY__SINK": "off"}
+    proxy = None
+    if telemetry:
+        proxy, rrd, tel_env = _open_proxy(settings, rid, rrd, False, console)
+        env.update(tel_env)
+    telemetry = proxy is not None
+    launcher = Launcher(settings, CLOSED_LOOP_SERVICES, env=env)
+    todo = jobs(["ours"], ["attentive"], trials, seed, first)
+    summary: dict = {"mode": "closed-loop", "seed": seed, "first": first, "panel_url": panel_url,
+                     "rrd": str(rrd) if telemetry else None, "recording_id": rid if telemetry else None,
+                     "rows": [], "trials": {"trials": [], "table": []}, "alive": []}
+    http = httpx.Client(base_url=panel_url, timeout=5.0, headers={"Authorization": f"Bearer {token}"})
+    t0 = time.monotonic()
+    runner = tel = None
+    console.print(f"[bold]handover demo[/]: the closed loop, {trials} simulated person(s) (attentive, seed {seed}, "
+                  f"trials {first}..{first + trials - 1})")
+    try:
+        runner = supervise(launcher, stop)
+        if telemetry:  # this process draws what it publishes as the camera: depth, camera, bodies
+            tel = open_telemetry(settings.model_copy(update={"telemetry": settings.telemetry.model_copy(update={
+                "sink": "grpc", "url": proxy.url, "recording_id": rid})}), "world")
+        with WorldPlayer(settings, launcher.endpoints.values(), on_frame=tel.feed if tel is not None else None) as world:
+            try:
+                await_alive(world.health, CLOSED_LOOP_SERVICES, start_timeout_s, stop)
+            except StartupError as e:
+                console.print(f"[red]{e}[/]")
+                raise
+            summary["alive"] = sorted(world.health.alive())
+            console.print(f"alive: {', '.join(summary['alive'])}")
+            if not wait_for(lambda: _ok(http, "/healthz") or stop.is_set(), 30, 0.2):
+                console.print("[red]the panel does not answer[/]")
+            if not wait_for(lambda: world.inputs.robot is not None or stop.is_set(), 10.0):
+                raise RuntimeError("robot_sim publishes no RobotState")
+            _announce(console, panel_url, token, proxy, rid, rrd)
+            console.print(f"up in {time.monotonic() - t0:.1f} s")
+            rows: list[dict] = summary["rows"]
+            failed: list[BaseException] = []
+
+            def play() -> None:
+                try:
+                    for job in todo:
+                        if stop.is_set():
+                            return
+                        row = world.trial(job, options, lambda m: console.print(f"[yellow]{m}[/]"), stop, leave=True)
+                        row["stopped"] = stop.is_set() and row["tasker_outcome"] == "not_started"
+                        rows.append(row)
+                        console.print(_row_line(row))
+                except BaseException as exc:  # reported by the main thread
+                    failed.append(exc)
+
+            player = threading.Thread(target=play, name="world", daemon=True)
+            player.start()
+            while player.is_alive() and not stop.wait(1.0):
+                status = _get(http, "/api/status")
+                if status is not None:
+                    console.print(_line(status))
+            player.join()
+            if failed:
+                raise failed[0]
+            wanted = len(rows)
+            wait_for(lambda: (_get(http, "/api/status") or {}).get("trials_finished", 0) >= wanted or stop.is_set(), 5.0, 0.2)
+            summary["trials"] = _get(http, "/api/trials") or summary["trials"]
+    finally:
+        http.close()
+        stop.set()
+        if runner is not None:
+            runner.join(timeout=20)
+        if tel is not None:
+            tel.close()
+        _close_proxy(proxy)
+    summary["wall_s"] = round(time.monotonic() - t0, 1)
+    _print_trials(console, summary["trials"])
+    _print_rows(console, summary["rows"])
+    _finish_rrd(console, proxy, rrd, settings, rid)
+    console.print(f"closed loop: {sum(r['tasker_outcome'] == 'success' for r in summary['rows'])} of {len(summary['rows'])} "
+                  f"handovers succeeded, {summary['wall_s']:.1f} s from start to the last trial's end")
+    return summary
+
+
+def _row_line(r: dict) -> str:
+    grasp = r["person"].get("grasp")
+    if r.get("stopped"):
+        return f"person {r['index']} ({grasp}): stopped before the executive closed the trial"
+    sec = "-" if r.get("trial_duration_s") is None else f"{r['trial_duration_s']:.1f} s"
+    return (f"person {r['index']} ({grasp}): {r['tasker_outcome']} (HandoverSim: {r['handoversim']}), trial {sec}, "
+            f"block on the {r['person'].get('block')}")
+
+
+def _print_rows(console: Console, rows: list[dict]) -> None:
+    sec = lambda x: "-" if x is None else f"{x:.2f}"  # noqa: E731
+    table = Table(title="the persons (the world's account, as handover bench --distributed)")
+    for col in ("person", "grasp", "tasker", "HandoverSim", "at (s)", "trial (s)", "contacts", "block"):
+        table.add_column(col)
+    for r in rows:
+        if r.get("stopped"):
+            table.add_row(str(r["index"]), str(r["person"].get("grasp")), "stopped", "-", "-", "-", "-", str(r["person"].get("block")))
+            continue
+        table.add_row(str(r["index"]), str(r["person"].get("grasp")), r["tasker_outcome"], r["handoversim"], sec(r["handoversim_time_s"]),
+                      sec(r.get("trial_duration_s")), str(r["world_contacts"] + r["arm_contacts"]), str(r["person"].get("block")))
+    console.print(table)
 
 
 def _ok(http: httpx.Client, path: str) -> bool:
@@ -305,7 +498,10 @@ def _get(http: httpx.Client, path: str) -> dict | None:
 
 def _line(s: dict) -> str:
     d = s["feed"]["detail"]
-    line = f"feed {s['feed']['state'] or '?'} {d.get('position_s') or 0:5.1f}/{d.get('duration_s') or 0:.1f} s"
+    if "person" in d:  # the closed loop's world (handover.world_player) says what the person does
+        line = f"world: {s['feed']['state'] or '?'}"
+    else:
+        line = f"feed {s['feed']['state'] or '?'} {d.get('position_s') or 0:5.1f}/{d.get('duration_s') or 0:.1f} s"
     e = s["grasp"]["by_side"].get("right") or s["grasp"]["latest"]
     if e:
         line += f" | {e['side']} hand: {e['label'] or e['status']}" + (f" {max(e['probabilities']):.2f}" if e["probabilities"] else "")

@@ -111,3 +111,17 @@ def test_json_is_a_flag(empty_router):
     assert "no service is alive" in r.stderr
     r = CliRunner().invoke(app, [*args, "--json", "true"], env={"HANDOVER_CACHE_DIR": cache})
     assert r.exit_code == 2 and "true" in r.stderr  # a flag takes no value: a usage error that names it
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--closed-loop", "--feed", "x.mcap"], "--feed replays a recording; --closed-loop plays the simulated persons instead"),
+    (["--closed-loop", "--scenario", "present-on-open-palm", "--loop"], "--scenario, --loop replay a recording"),
+    (["--closed-loop", "--trials", "0"], "0: expected 1 to 100 persons"),
+    (["--trials", "3"], "--trials counts the closed loop's persons: give --closed-loop with it"),
+], ids=["feed", "scenario-loop", "no-persons", "trials-alone"])
+def test_the_demos_modes_refuse_each_others_options_before_starting_anything(args, says):
+    from typer.testing import CliRunner
+
+    r = CliRunner().invoke(app, ["demo", *args], env={"COLUMNS": "300"})
+    flat = " ".join(r.output.replace("│", " ").split())
+    assert r.exit_code == 2 and says in flat, r.output

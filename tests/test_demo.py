@@ -104,3 +104,64 @@ def test_the_looping_demo_keeps_a_bounded_recording_and_saves_it_at_the_end(tmp_
     day = 86400 * 10**9
     assert all(abs(s - 1_700_000_000 * 10**9) < day for e in got.values() for s in e["stamps"])
     verify(rrd)
+
+
+def test_the_closed_loop_demo_hands_a_block_over_through_the_processes(tmp_path, cell, monkeypatch):
+    """``handover demo --closed-loop``, one person: the world in this process presents a block to
+    the planner, classifier, robot_sim and tasker over Zenoh, the robot takes it and the person
+    lets go; the panel's /api/trials has the success, the .rrd holds the world's camera, the
+    classifier's crops and the robot, and every process of the run is gone at the end."""
+    import psutil
+
+    from handover import demo
+    from handover.world_player import LOOP
+
+    assert demo.CLOSED_LOOP_SERVICES == (*LOOP, "panel")
+    launchers, proxies = [], []
+
+    class SpyLauncher(demo.Launcher):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            launchers.append(self)
+
+    class SpyProxy(demo.RerunProxy):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            proxies.append(self)
+
+    monkeypatch.setattr(demo, "Launcher", SpyLauncher)
+    monkeypatch.setattr(demo, "RerunProxy", SpyProxy)
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    settings = Settings(cell=cell, launcher=LauncherSettings(base_port=free_port_block(len(SERVICES))),
+                        panel=PanelSettings(port=free_port_block(1)))
+    out = io.StringIO()
+    rrd = tmp_path / "closed.rrd"
+    summary = demo.run_closed_loop(settings, 1, Console(file=out, width=200, force_terminal=False), threading.Event(), rrd=rrd)
+    text = out.getvalue()
+
+    assert summary["alive"] == sorted((*demo.CLOSED_LOOP_SERVICES, "camera_replay")), text[:2000]  # the world stands in for the camera
+    (row,) = summary["rows"]
+    assert (row["index"], row["seed"], row["condition"]) == (demo.CLOSED_LOOP_FIRST, demo.CLOSED_LOOP_SEED, "attentive")
+    assert row["tasker_outcome"] == "success" and row["handoversim"] == "success" and row["block_at_drop"], row
+    assert row["person"]["block"] == "table" and row["world_contacts"] == 0
+    # HandoverSim's success needs the person to have let go of the block the robot holds
+    assert [w for _t, w in row["events"]][:2] == ["robot holds the block", "robot released the block"], row["events"]
+    trials = summary["trials"]["trials"]  # what the panel's /api/trials said
+    assert any(t["outcome"] == "success" and t["scenario"] == "closed-loop" for t in trials), trials
+    assert next(r for r in summary["trials"]["table"] if r["method"] == "ours")["successes"] >= 1
+    assert f"person {demo.CLOSED_LOOP_FIRST} (" in text and "success (HandoverSim: success)" in text
+    assert "world: person" in text  # the panel's feed card: the world's heartbeat
+    assert "closed loop: 1 of 1 handovers succeeded" in text
+
+    from rerun.chunk import RrdReader
+
+    got = set(RrdReader(rrd).store().schema().entity_paths())
+    assert {"/world/camera/depth", "/robot/joint_transforms", "/world/hand/right/crop"} <= got, sorted(got)
+    assert any(p.startswith("/world/body/") for p in got)
+    assert rrd.with_suffix(".rbl").is_file() and not rrd.with_suffix(".stream.rrd").exists()
+
+    (launcher,) = launchers
+    assert all(c.proc is not None and c.proc.poll() is not None and c.restarts == 0 for c in launcher.children.values())
+    assert proxies and all(p.proc.poll() is not None for p in proxies)
+    left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before and p.status() != psutil.STATUS_ZOMBIE]
+    assert not left, left
