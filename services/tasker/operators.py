@@ -149,7 +149,7 @@ def grasp_object(x: Executive) -> Status:
     the 15 first touches still came as the fingers closed, on blocks misplaced by up to 3.6 cm).
     Where the fingers stop at that width on nothing and perception still puts the block between
     them, they close on to ``reclose_m``: the block was narrower than measured (the box fit
-    overestimates it by up to 3.5 cm where it takes in the fingers beside it), and without this
+    overestimates it by up to 3.9 cm where it takes in the fingers beside it), and without this
     every attempt on such a hand missed the same way until the trial timed out."""
     goal = x.goal
     if goal is None:
