@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import signal
 import threading
 import time
@@ -86,6 +87,57 @@ class ServiceContext:
 
 
 Setup = Callable[[ServiceContext], Callable[[], None] | None]
+
+
+MAX_LAG_PERIODS = 5
+"""A fixed-rate loop fallen this many periods behind (a stalled machine) restarts its schedule
+rather than bursting to catch up."""
+
+
+def paced(stop: threading.Event, period: float, max_lag_periods: int = MAX_LAG_PERIODS):
+    """Yield once every ``period`` seconds on the monotonic clock until ``stop`` is set: the
+    control loops of the robot backends (robot_sim, franka) share this schedule."""
+    next_at = time.monotonic()
+    while not stop.is_set():
+        yield
+        next_at += period
+        wait = next_at - time.monotonic()
+        if wait < -max_lag_periods * period:
+            next_at = time.monotonic()
+        elif wait > 0:
+            stop.wait(wait)
+
+
+def tick_rate(ticks) -> float:
+    """Ticks per second over the monotonic times in ``ticks`` (0 with fewer than two)."""
+    t = list(ticks)
+    return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+
+
+class CommandInbox:
+    """Robot commands from the bus, queued for the next control step; a full queue drops the
+    command and counts it (``dropped``), as every robot backend must."""
+
+    def __init__(self, ctx: ServiceContext, depth: int = 256):
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._ctx = ctx
+        self.dropped = 0
+        ctx.bus.subscribe(topics.ROBOT_COMMAND, self._put)
+
+    def _put(self, cmd) -> None:
+        try:
+            self._queue.put_nowait(cmd)
+        except queue.Full:
+            self.dropped += 1
+            self._ctx.bus.counters.error("RobotCommand", "command queue full: dropped", decode_error=False)
+
+    def drain(self):
+        """The commands waiting, oldest first."""
+        while True:
+            try:
+                yield self._queue.get_nowait()
+            except queue.Empty:
+                return
 
 
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:

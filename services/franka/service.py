@@ -21,21 +21,17 @@ state, the robot's last error, the last trajectory's tracking error, the core's 
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from collections import deque
 
 from handover.services.franka.core import FrankaCore
 from handover.services.franka.link import FrankyLink, LinkError, MotionError
 from handover.shared import topics
-from handover.shared.messages import RobotCommand
-from handover.shared.runtime import ServiceContext, service_main
+from handover.shared.runtime import CommandInbox, ServiceContext, paced, service_main, tick_rate
 
 NAME = "franka"
 QUEUE_DEPTH = 256
 """Commands waiting for the next control step (far more than a 10 Hz executive sends)."""
-MAX_LAG_PERIODS = 5
-"""Fallen this many periods behind (a stalled machine): restart the schedule, do not catch up."""
 
 log = logging.getLogger("handover.franka")
 
@@ -44,26 +40,16 @@ def setup(ctx: ServiceContext):
     cfg = ctx.settings.franka
     core = FrankaCore(cfg)
     link = FrankyLink(cfg)
-    commands: queue.Queue[RobotCommand] = queue.Queue(maxsize=QUEUE_DEPTH)
+    commands = CommandInbox(ctx, QUEUE_DEPTH)
     executive = ctx.bus.latest(topics.TASKER_STATE)
     ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
     clocks: deque[tuple[float, float]] = deque(maxlen=int(cfg.rate_hz * 2))
     """(wall, robot) clock pairs: a simulator on a busy machine runs slower than real time."""
-    figures = {"dropped_commands": 0, "reconnects": 0, "connects": 0}
+    figures = {"reconnects": 0, "connects": 0}
     said: dict[str, str | None] = {"connect_error": None}
 
-    def on_command(cmd: RobotCommand) -> None:
-        try:
-            commands.put_nowait(cmd)
-        except queue.Full:
-            figures["dropped_commands"] += 1
-            ctx.bus.counters.error("RobotCommand", "command queue full: dropped", decode_error=False)
-
-    ctx.bus.subscribe(topics.ROBOT_COMMAND, on_command)
-
     def detail() -> dict:
-        t = list(ticks)
-        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+        rate = tick_rate(ticks)
         tr = core.tracking
         c = list(clocks)
         pace = (c[-1][1] - c[0][1]) / (c[-1][0] - c[0][0]) if len(c) > 1 and c[-1][0] > c[0][0] else None
@@ -74,7 +60,8 @@ def setup(ctx: ServiceContext):
                 "robot_error": core.error or None, "last_refusal": core.rejected_reason or None,
                 "tracking_trajectory": tr.trajectory_id or None, "tracking_max_rad": None if tr.max_rad is None else round(tr.max_rad, 5),
                 "tracking_rms_rad": None if tr.rms_rad is None else round(tr.rms_rad, 5),
-                "settle_s": None if tr.settle_s is None else round(tr.settle_s, 3), **figures, **core.counts}
+                "settle_s": None if tr.settle_s is None else round(tr.settle_s, 3),
+                "dropped_commands": commands.dropped, **figures, **core.counts}
 
     ctx.detail_fn = detail
     period = 1.0 / cfg.rate_hz
@@ -136,11 +123,7 @@ def setup(ctx: ServiceContext):
             except LinkError as exc:
                 lose(str(exc))
                 schedule["next_connect"] = now + cfg.reconnect_s
-        while True:
-            try:
-                cmd = commands.get_nowait()
-            except queue.Empty:
-                break
+        for cmd in commands.drain():
             ack, actions = core.command(cmd)
             if not ack.accepted:
                 ctx.bus.counters.error("RobotCommand refused", f"{cmd.command_id}: {ack.reason}", decode_error=False)
@@ -159,18 +142,11 @@ def setup(ctx: ServiceContext):
             ctx.state = core.mode
 
     def loop() -> None:
-        next_at = time.monotonic()
-        while not ctx.stop.is_set():
+        for _ in paced(ctx.stop, period):
             try:
                 tick(time.monotonic())
             except Exception as exc:  # a bug must not take the arm's driver down: a velocity command runs out by itself
                 ctx.bus.counters.error("franka", f"{type(exc).__name__}: {exc}", decode_error=False, code="tick", exc=exc)
-            next_at += period
-            wait = next_at - time.monotonic()
-            if wait < -MAX_LAG_PERIODS * period:
-                next_at = time.monotonic()
-            elif wait > 0:
-                ctx.stop.wait(wait)
         link.close()
 
     return loop

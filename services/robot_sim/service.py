@@ -28,20 +28,16 @@ held, closes on nothing, watchdog stops), the mode, and the last refusal.
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from collections import deque
 
 from handover.services.robot_sim.core import RobotSim
 from handover.shared import topics
-from handover.shared.messages import RobotCommand
-from handover.shared.runtime import ServiceContext, service_main
+from handover.shared.runtime import CommandInbox, ServiceContext, paced, service_main, tick_rate
 
 NAME = "robot_sim"
 QUEUE_DEPTH = 256
 """Commands waiting for the next control step (far more than a 10 Hz executive sends)."""
-MAX_LAG_PERIODS = 5
-"""Fallen this many periods behind (a stalled machine): restart the schedule, do not catch up."""
 
 log = logging.getLogger("handover.robot_sim")
 
@@ -49,39 +45,23 @@ log = logging.getLogger("handover.robot_sim")
 def setup(ctx: ServiceContext):
     cfg = ctx.settings.robot_sim
     sim = RobotSim(cfg)
-    commands: queue.Queue[RobotCommand] = queue.Queue(maxsize=QUEUE_DEPTH)
+    commands = CommandInbox(ctx, QUEUE_DEPTH)
     truth = ctx.bus.latest(topics.TRUTH)
     executive = ctx.bus.latest(topics.TASKER_STATE)  # the watchdog's input: the executive's 10 Hz state
     ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
-    dropped = {"commands": 0}
-
-    def on_command(cmd: RobotCommand) -> None:
-        try:
-            commands.put_nowait(cmd)
-        except queue.Full:
-            dropped["commands"] += 1
-            ctx.bus.counters.error("RobotCommand", "command queue full: dropped", decode_error=False)
-
-    ctx.bus.subscribe(topics.ROBOT_COMMAND, on_command)
 
     def detail() -> dict:
-        t = list(ticks)
-        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
-        return {"rate_hz": round(rate, 1), "mode": sim.mode, "gripper_width": round(sim.width, 4),
-                "holding": int(sim.holding), "dropped_commands": dropped["commands"],
+        return {"rate_hz": round(tick_rate(ticks), 1), "mode": sim.mode, "gripper_width": round(sim.width, 4),
+                "holding": int(sim.holding), "dropped_commands": commands.dropped,
                 "last_refusal": sim.rejected_reason or None, **sim.counts}
 
     ctx.detail_fn = detail
     period = 1.0 / cfg.rate_hz
 
     def loop() -> None:
-        last = next_at = time.monotonic()
-        while not ctx.stop.is_set():
-            while True:
-                try:
-                    cmd = commands.get_nowait()
-                except queue.Empty:
-                    break
+        last = time.monotonic()
+        for _ in paced(ctx.stop, period):
+            for cmd in commands.drain():
                 ack = sim.command(cmd)
                 if not ack.accepted:
                     ctx.bus.counters.error("RobotCommand refused", f"{cmd.command_id}: {ack.reason}", decode_error=False)
@@ -100,12 +80,6 @@ def setup(ctx: ServiceContext):
             ctx.bus.publish(topics.ROBOT_STATE, sim.state(ctx.clock.now_ns(), ctx.settings.cell))
             ticks.append(now)
             ctx.state = sim.mode
-            next_at += period
-            wait = next_at - time.monotonic()
-            if wait < -MAX_LAG_PERIODS * period:
-                next_at = time.monotonic()
-            elif wait > 0:
-                ctx.stop.wait(wait)
 
     return loop
 
