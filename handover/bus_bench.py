@@ -8,7 +8,10 @@ two processes share it). Two payloads: a 640x576 uint16 depth frame (the Azure K
 image) and a ~1 KiB control message (a TaskerState with a logical state).
 
 Phases per payload: warm-up, then latency (paced, so queues stay empty), then throughput
-(back-to-back with blocking congestion control, so the sender goes as fast as the receiver).
+(back-to-back with blocking congestion control, so the sender goes as fast as the receiver: the
+services' publishers of these streams drop samples under congestion instead, see
+``handover.shared.topics.Topic.latest``, so the throughput phase puts the same encoded bytes on the
+same key with ``Bus.put_raw(block=True)``).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np
 
 from handover.shared import topics
 from handover.shared.bus import Bus, free_port, wait_for
-from handover.shared.codec import encode
+from handover.shared.codec import encode, zenoh_encoding
 from handover.shared.messages import Control, DepthFrame, TaskerState
 from handover.shared.settings import BusSettings, Settings
 
@@ -113,8 +116,9 @@ def run(latency_n: int = 300, throughput_n: int = 600, rate_hz: float = 100.0, l
             time.sleep(0.3)
             log(f"{name}: throughput, {throughput_n} messages back to back")
             t0 = time.monotonic_ns()
-            for i in range(throughput_n):
-                bus.publish(topic, make(time.monotonic_ns(), i, "throughput"))
+            key, encoding = topic.key(BENCH_CELL), zenoh_encoding(topic.type.__name__)
+            for i in range(throughput_n):  # blocking puts: a stream's publisher would drop what the link cannot take
+                bus.put_raw(key, encode(make(time.monotonic_ns(), i, "throughput")), encoding, block=True)
             sent_at[name] = (t0, time.monotonic_ns())
             time.sleep(0.5)
         bus.publish(topics.CONTROL, Control(stamp_ns=time.monotonic_ns(), cell=BENCH_CELL, action="stop"))

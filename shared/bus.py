@@ -59,6 +59,16 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     return conf
 
 
+def publisher_qos(topic: topics.Topic) -> dict:
+    """How a publisher of ``topic`` behaves under congestion (see ``Topic.latest``): a stream
+    drops its samples rather than wait, at the data priority; every other topic blocks until
+    its sample is queued, at the interactive priority, so a command never waits behind a
+    camera frame in the same queue."""
+    if topic.latest:
+        return {"congestion_control": zenoh.CongestionControl.DROP, "priority": zenoh.Priority.DATA}
+    return {"congestion_control": zenoh.CongestionControl.BLOCK, "priority": zenoh.Priority.INTERACTIVE_HIGH}
+
+
 LOG_INTERVAL_S = 10.0
 """Least time between two log lines about the same kind of failure."""
 
@@ -180,7 +190,7 @@ class Bus:
                 pub = self._publishers.get(key)
                 if pub is None:
                     pub = self._session.declare_publisher(key, encoding=zenoh.Encoding(zenoh_encoding(topic.type.__name__)),
-                                                          congestion_control=zenoh.CongestionControl.BLOCK)
+                                                          **publisher_qos(topic))
                     self._publishers[key] = pub
         pub.put(encode(msg))
         self.counters.sent()

@@ -48,6 +48,15 @@ class Topic:
     topic needs none: each service publishes only its own key."""
     askers: tuple[str, ...] = ()
     """For a queryable: who may send it requests."""
+    latest: bool = False
+    """A stream whose newest sample supersedes the older ones (camera frames, states,
+    estimates, heartbeats): under congestion its samples are dropped, never queued. A reader
+    that falls behind then misses frames instead of stalling everyone else: with blocking
+    puts, one slow subscriber on ``camera/depth`` filled the router's queue to it, which then
+    stopped reading from the camera's link, and the body frames on that link stood still for
+    seconds (issue 13; ``tests/test_bus.py`` plants such a reader). Topics that are not
+    ``latest`` (commands, control, trial records) block instead: each of them counts, and they
+    travel at a higher priority than the streams, in a queue of their own."""
 
     def key(self, cell: str, service: str | None = None) -> str:
         """The full key; for a per-service topic, ``service=None`` gives the ``*`` wildcard."""
@@ -58,22 +67,22 @@ class Topic:
         return f"{ROOT}/{cell}/{self.name}"
 
 
-DEPTH = Topic("camera/depth", m.DepthFrame, publishers=("camera_replay",))
-CAMERA_INFO = Topic("camera/info", m.CameraInfo, publishers=("camera_replay",))
-BODY = Topic("body", m.BodyFrame, publishers=("camera_replay",))
-TRUTH = Topic("truth", m.Truth, publishers=("camera_replay",))
-GRASP = Topic("grasp", m.GraspEstimate, publishers=("classifier",))
+DEPTH = Topic("camera/depth", m.DepthFrame, publishers=("camera_replay",), latest=True)
+CAMERA_INFO = Topic("camera/info", m.CameraInfo, publishers=("camera_replay",), latest=True)
+BODY = Topic("body", m.BodyFrame, publishers=("camera_replay",), latest=True)
+TRUTH = Topic("truth", m.Truth, publishers=("camera_replay",), latest=True)
+GRASP = Topic("grasp", m.GraspEstimate, publishers=("classifier",), latest=True)
 PLAN = Topic("planner/plan", m.PlanRequest, reply=m.PlanResult, publishers=("planner",), askers=("tasker", CLI))
 """A queryable: PlanRequest in, PlanResult back."""
-ROBOT_STATE = Topic("robot/state", m.RobotState, publishers=("robot_sim", "franka"))
+ROBOT_STATE = Topic("robot/state", m.RobotState, publishers=("robot_sim", "franka"), latest=True)
 """The arm's state: from robot_sim, or from franka in its place."""
 ROBOT_COMMAND = Topic("robot/command", m.RobotCommand, publishers=("tasker", "panel", CLI))
 """Moves the arm: only the executive, the operator's panel and the CLI's control."""
-TASKER_STATE = Topic("tasker/state", m.TaskerState, publishers=("tasker",))
+TASKER_STATE = Topic("tasker/state", m.TaskerState, publishers=("tasker",), latest=True)
 CONTROL = Topic("control", m.Control, publishers=("panel", CLI))
 """Steers the executive (start, estop, reset...): only the panel and the CLI's control."""
 TRIAL = Topic("trial", m.TrialRecord, publishers=("tasker",))
-STATUS = Topic("status", m.ServiceStatus, per_service=True)
+STATUS = Topic("status", m.ServiceStatus, per_service=True, latest=True)
 
 TOPICS: tuple[Topic, ...] = (DEPTH, CAMERA_INFO, BODY, TRUTH, GRASP, PLAN, ROBOT_STATE, ROBOT_COMMAND, TASKER_STATE, CONTROL, TRIAL,
                              STATUS)

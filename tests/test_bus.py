@@ -263,3 +263,69 @@ def test_counters_log_each_kind_of_failure_once_per_interval(caplog):
     assert "(header_depth; first of its kind" in lines[0] and "(magic; first of its kind" in lines[1]
     assert "(header_depth; 500 more since the last line" in lines[2] and "901 deep" in lines[2]
     assert counters.decode_errors["BodyFrame"] == 503 and counters.errors[("BodyFrame", "header_depth")] == 502
+
+
+def test_a_slow_reader_of_a_stream_drops_its_frames_and_stalls_no_one(cell):
+    """Issue 13: one subscriber of ``camera/depth`` that takes 5 s per frame, behind a router.
+    With blocking puts (this test, run with the streams' QoS set to BLOCK, measured gaps of 2.1 s
+    in the body frames and a publish call blocked for 5 s) the router's queue to the slow reader
+    fills, the router stops reading the camera's link and the body frames behind the depth
+    frames stand still. Streams drop instead: the body frames keep coming, the camera's puts
+    never wait, and a command put during the congestion still arrives."""
+    import json
+    import threading
+
+    import zenoh
+
+    from handover.shared.bus import Bus
+    from handover.shared.messages import RobotCommand
+    from tests.conftest import free_port, loopback_settings
+
+    port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    router = zenoh.open(conf)
+
+    def client(name):
+        s = loopback_settings(connect=[port], cell=cell)
+        s.bus.mode = "client"
+        return Bus(s, name)
+
+    camera, slow, tasker, robot = client("camera_replay"), client("classifier"), client("tasker"), client("robot_sim")
+    try:
+        slow.subscribe(topics.DEPTH, lambda m: time.sleep(5.0))
+        bodies, commands = [], []
+        tasker.subscribe(topics.BODY, lambda m: bodies.append(time.monotonic()))
+        robot.subscribe(topics.ROBOT_COMMAND, commands.append)
+        time.sleep(1.0)
+        stop = time.monotonic() + 6.0
+        depth = DepthFrame(stamp_ns=0, seq=0, depth=np.full((576, 640), 1000, np.uint16))  # the Kinect's NFOV unbinned frame
+
+        def depth_loop():
+            while time.monotonic() < stop:
+                camera.publish(topics.DEPTH, depth)
+                time.sleep(0.005)
+
+        feeder = threading.Thread(target=depth_loop, daemon=True)
+        feeder.start()
+        longest_put = 0.0
+        while time.monotonic() < stop:
+            t0 = time.monotonic()
+            camera.publish(topics.BODY, BodyFrame(stamp_ns=0))
+            longest_put = max(longest_put, time.monotonic() - t0)
+            if len(bodies) == 30:
+                tasker.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=0, command_id="during-congestion", kind="stop"))
+            time.sleep(1 / 30)
+        feeder.join(10)
+        assert bodies, "no body frame arrived"
+        gap = float(np.max(np.diff(bodies + [time.monotonic()])))
+        assert gap < 1.0, f"the body frames stood still for {gap:.2f} s behind a slow depth reader"
+        assert len(bodies) > 60, f"only {len(bodies)} body frames in 6 s"
+        assert longest_put < 1.0, f"a body put waited {longest_put:.2f} s"
+        assert wait_for(lambda: commands, 3) and commands[0].command_id == "during-congestion"
+    finally:
+        for b in (camera, slow, tasker, robot):
+            b.close()
+        router.close()
