@@ -35,12 +35,13 @@ test: setup system-deps
 demo: setup
 	$(VENV)/bin/handover demo --closed-loop
 
-# The README's quick pictures, made anew: the panel in Chromium (the browser test writes its
-# screenshot here) and one simulated sample per class. The tests never write into docs/.
+# The README's quick pictures, made anew: the panel in Chromium during the closed-loop demo
+# (handover/screenshot.py: saved once the first person's trial is in Table I and the robot is on its
+# way to the second block) and one simulated sample per class. The tests never write into docs/.
 # The slow ones come from their own commands: docs/bench.png from `handover bench --out`,
 # docs/confusion.png from `handover classifier eval --plot`, docs/classifier_curves.png from training.
 pictures: setup system-deps
-	HANDOVER_PICTURES_DIR=docs $(PY) -m pytest -q tests/test_browser.py
+	$(PY) -m handover.screenshot docs/panel.png
 	$(VENV)/bin/handover world show --grid --out docs/class_grid.png
 
 clean:

@@ -3,9 +3,8 @@
 status change, show the grasp and the services, press pause and see the operator stop.
 
 The screenshot goes under pytest's ``tmp_path``, so a test run leaves the tracked files alone.
-When ``HANDOVER_PICTURES_DIR`` is set, a passing run also copies it there as ``panel.png``:
-``make pictures`` runs ``HANDOVER_PICTURES_DIR=docs pytest tests/test_browser.py`` to refresh
-the picture in the README (docs/panel.png)."""
+The README's picture (docs/panel.png) comes from the closed loop instead: ``make pictures`` runs
+``python -m handover.screenshot``."""
 
 from __future__ import annotations
 
@@ -27,8 +26,6 @@ from tests.conftest import free_port_block
 CHROMIUM = "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[1]
 FEED = ROOT / "data" / "hold-pinch-side.mcap"
-PICTURES_DIR = "HANDOVER_PICTURES_DIR"
-"""Where a passing run also leaves its screenshot (unset: only under tmp_path)."""
 TOKEN = "browser-token"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
         "--disable-component-update", "--disable-sync"]
@@ -132,8 +129,3 @@ def test_page_shows_the_live_system_and_pause_stops_the_operator(running_system,
             browser.close()
     assert shot.stat().st_size > 20_000
     assert os.path.getmtime(shot) > time.time() - 300
-    if os.environ.get(PICTURES_DIR):
-        pictures = Path(os.environ[PICTURES_DIR])
-        pictures.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(shot, pictures / "panel.png")
-        assert (pictures / "panel.png").read_bytes() == shot.read_bytes()

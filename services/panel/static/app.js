@@ -46,8 +46,12 @@ function renderServices(s) {
     el("td", {}, h.status ? `${h.status.msgs_in} / ${h.status.msgs_out}` : "-"),
     el("td", {}, h.status ? Object.values(h.status.decode_errors).reduce((a, b) => a + b, 0) : "-"))));
   const f = s.feed, d = f.detail || {};
-  $("feed").textContent = f.state == null ? "feed: not heard" :
-    `feed: ${f.state} · frame ${d.frame ?? "-"} / ${d.frames ?? "-"} · ${fmt(d.position_s, 1)} / ${fmt(d.duration_s, 1)} s · ${fmt(d.rate_hz, 1)} Hz`;
+  // a recording has frames and a duration; the closed loop's simulated world has neither
+  const parts = [`feed: ${f.state}`];
+  if (d.frame != null) parts.push(`frame ${d.frame} / ${d.frames ?? "-"}`);
+  if (d.position_s != null) parts.push(`${fmt(d.position_s, 1)} / ${fmt(d.duration_s, 1)} s`);
+  if (d.rate_hz != null) parts.push(`${fmt(d.rate_hz, 1)} Hz`);
+  $("feed").textContent = f.state == null ? "feed: not heard" : parts.join(" · ");
 }
 
 function renderGrasp(s) {
