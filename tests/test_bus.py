@@ -293,9 +293,10 @@ def test_a_slow_reader_of_a_stream_drops_its_frames_and_stalls_no_one(cell):
         s.bus.mode = "client"
         return Bus(s, name)
 
+    done = threading.Event()
     camera, slow, tasker, robot = client("camera_replay"), client("classifier"), client("tasker"), client("robot_sim")
     try:
-        slow.subscribe(topics.DEPTH, lambda m: time.sleep(5.0))
+        slow.subscribe(topics.DEPTH, lambda m: done.wait(5.0))  # 5 s a frame, until the test ends
         bodies, commands = [], []
         tasker.subscribe(topics.BODY, lambda m: bodies.append(time.monotonic()))
         robot.subscribe(topics.ROBOT_COMMAND, commands.append)
@@ -326,6 +327,7 @@ def test_a_slow_reader_of_a_stream_drops_its_frames_and_stalls_no_one(cell):
         assert longest_put < 1.0, f"a body put waited {longest_put:.2f} s"
         assert wait_for(lambda: commands, 3) and commands[0].command_id == "during-congestion"
     finally:
+        done.set()  # the slow reader's callback returns, so its session closes at once
         for b in (camera, slow, tasker, robot):
             b.close()
         router.close()
