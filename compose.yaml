@@ -7,7 +7,10 @@
 # generates one password per service on first use (kept in volumes across restarts) and the
 # router's configuration with the ACL generated from shared/topics.py. zenohd refuses every
 # connection without valid credentials; each service joins as a client, as its own user, and
-# sees only its own password (its own volume).
+# sees only its own password (its own volume). TLS: bus-keys also generates a private CA and
+# zenohd's certificate (for zenohd, localhost and 127.0.0.1); zenohd listens on tls/ only, and
+# every service verifies it with the CA in its own volume (HANDOVER_BUS__ROOT_CA_FILE), so no
+# other process on the network can pose as the router, and the bus is encrypted on the wire.
 #
 # Hardening (issue 16): every container has a read-only root (a small /tmp in memory; the
 # panel's ledger and token on their own volume), drops every capability (bus-keys keeps CHOWN
@@ -87,9 +90,10 @@ x-handover: &handover
     HANDOVER_CELL: ${HANDOVER_CELL:-cell0}
     HANDOVER_LOG_LEVEL: ${HANDOVER_LOG_LEVEL:-INFO}
     HANDOVER_BUS__MODE: client
-    HANDOVER_BUS__CONNECT: '["tcp/zenohd:7447"]'
+    HANDOVER_BUS__CONNECT: '["tls/zenohd:7447"]'
     HANDOVER_BUS__MULTICAST_SCOUTING: "false"
     HANDOVER_BUS__PASSWORD_FILE: /run/handover-bus/password
+    HANDOVER_BUS__ROOT_CA_FILE: /run/handover-bus/ca.pem
 
 services:
   bus-keys:
@@ -124,11 +128,11 @@ services:
     depends_on:
       bus-keys:
         condition: service_completed_successfully
-    command: ["-c", "/keys/router.json5", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    command: ["-c", "/keys/router.json5", "--listen", "tls/0.0.0.0:7447", "--no-multicast-scouting"]
     volumes:
       - bus-router:/keys:ro
-    # Host tools (`handover status`, a recorder) join here as the `cli` user; loopback only,
-    # since nothing on the bus is encrypted.
+    # Host tools (`handover status`, a recorder) join here as the `cli` user, over TLS with the
+    # CA of the bus-router volume (ca.pem); loopback only all the same.
     ports:
       - "127.0.0.1:${ZENOH_HOST_PORT:-7447}:7447"
 
@@ -206,7 +210,7 @@ services:
     command: ["python", "-m", "handover.services.franka"]
     environment:
       <<: *handover-env
-      HANDOVER_BUS__CONNECT: '["tcp/127.0.0.1:${ZENOH_HOST_PORT:-7447}"]'
+      HANDOVER_BUS__CONNECT: '["tls/127.0.0.1:${ZENOH_HOST_PORT:-7447}"]'
       HANDOVER_BUS__USER: franka
       HANDOVER_FRANKA__HOST: ${FRANKA_HOST:-172.16.0.2}
       HANDOVER_FRANKA__MODEL: ${FRANKA_MODEL:-panda}

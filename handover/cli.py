@@ -96,7 +96,7 @@ app.command("fuzz")(fuzz_command)
 
 CellOpt = Annotated[Optional[str], typer.Option(help="Workcell name (default: HANDOVER_CELL or cell0).")]
 PortOpt = Annotated[
-    Optional[int], typer.Option(help="Service i listens on tcp/127.0.0.1:<base-port + i> (default: HANDOVER_LAUNCHER__BASE_PORT or 7450).")
+    Optional[int], typer.Option(help="Service i joins the router on tls/127.0.0.1:<base-port + i>, tcp/ with HANDOVER_BUS__TLS=false (default: HANDOVER_LAUNCHER__BASE_PORT or 7450).")
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 

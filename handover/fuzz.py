@@ -616,15 +616,15 @@ class _Senders:
     def __init__(self, settings, endpoint: str, users: set[str], query_timeout_s: float):
         import zenoh
 
-        from handover.shared import access
+        from handover.launcher import joining
         from handover.shared.bus import zenoh_config
 
         self._zenoh = zenoh
         self.sessions = {}
         self.publishers: dict[str, Any] = {}
+        anonymous = settings.model_copy(update={"bus": settings.bus.model_copy(update={"user": None, "password": None})})
         for user in sorted(users):
-            bus = settings.bus.model_copy(update={"mode": "client", "listen": [], "connect": [endpoint], "user": None, "password": None})
-            as_user = access.as_user(settings.model_copy(update={"bus": bus}), user)
+            as_user = joining(anonymous, [endpoint], user)  # the launcher's router: its TLS CA too
             self.sessions[user] = zenoh.open(zenoh_config(as_user.bus))
         self.timeout = query_timeout_s
         self.window = threading.Semaphore(QUERY_WINDOW)
@@ -734,7 +734,7 @@ def run_fuzz(options: FuzzOptions, settings=None, progress: Callable[[int, int, 
             raise FuzzError(str(exc)) from None
         for name in topics.SERVICES:
             monitor.subscribe(topics.STATUS, beats.on, service=name)
-        say(f"starting {', '.join(topics.SERVICES)} on tcp/127.0.0.1:{base}-{base + len(topics.SERVICES) - 1}")
+        say(f"starting {', '.join(topics.SERVICES)} on {endpoint.split('/')[0]}/127.0.0.1:{base}-{base + len(topics.SERVICES) - 1}")
         if not wait_for(lambda: set(topics.SERVICES) <= set(beats.last) and set(topics.SERVICES) <= monitor.alive(0.5), options.startup_s, 0.2):
             raise FuzzError(f"services did not come up within {options.startup_s:.0f} s: heard {sorted(beats.last)}, "
                             f"see {log_path}")

@@ -4,10 +4,14 @@ Which processes: ``SERVICES`` by default; ``franka`` in robot_sim's place, and t
 (``ros_bridge``, docs/ros2.md) beside them, only when named (``handover up --with ros_bridge``).
 
 Topology: a star. The launcher holds the bus router (:class:`handover.shared.access.Router`): it
-listens on ``tcp/127.0.0.1:<base_port + i>`` for each service *i*, admits only the users of the
-credentials file (generated on first use under the cache folder, mode 600) and enforces the ACL
-generated from the topic table. Service *i* joins it as a Zenoh client on its own port, as its
-own user, and listens nowhere; a CLI joins the same way as the ``cli`` user (:func:`joining`).
+listens on ``tls/127.0.0.1:<base_port + i>`` for each service *i* (``tcp/`` with
+``bus.tls=false``), admits only the users of the credentials file (generated on first use under
+the cache folder, mode 600) and enforces the ACL generated from the topic table. Over TLS it
+presents a certificate signed by a private CA generated beside the credentials on first use
+(:func:`handover.shared.access.ensure_tls`); every session that joins verifies it with that CA
+(``HANDOVER_BUS__ROOT_CA_FILE``), so a process that took the port first cannot pose as the router.
+Service *i* joins it as a Zenoh client on its own port, as its own user, and listens nowhere; a
+CLI joins the same way as the ``cli`` user (:func:`joining`).
 Why not the peer mesh of before: docs/architecture.md, "Who may say what". A restarted service
 reconnects to the router, which lives as long as the launcher.
 
@@ -45,17 +49,26 @@ log = logging.getLogger("handover.launcher")
 _PR_SET_PDEATHSIG = 1
 
 
-def endpoints(base_port: int, services: tuple[str, ...] = SERVICES, host: str = "127.0.0.1") -> dict[str, str]:
-    """Each service's listen endpoint: ``tcp/<host>:<base_port + index>``."""
-    return {name: f"tcp/{host}:{base_port + i}" for i, name in enumerate(services)}
+def endpoints(base_port: int, services: tuple[str, ...] = SERVICES, host: str = "127.0.0.1", scheme: str = "tcp") -> dict[str, str]:
+    """Each service's router endpoint: ``<scheme>/<host>:<base_port + index>`` (the launcher's
+    scheme is ``tls`` unless ``bus.tls`` is off)."""
+    return {name: f"{scheme}/{host}:{base_port + i}" for i, name in enumerate(services)}
 
 
-def joining(settings: Settings, peers) -> Settings:
+def joining(settings: Settings, peers, user: str = CLI) -> Settings:
     """Settings for one more session (a CLI, a watcher) that joins the launcher's router at
-    ``peers`` as a client, listening nowhere, as the ``cli`` user (its password from the
-    credentials file, generated on first use) unless ``settings.bus`` already names a user."""
-    bus = settings.bus.model_copy(update={"connect": list(dict.fromkeys(peers)), "listen": [], "mode": "client"})
-    return access.as_user(settings.model_copy(update={"bus": bus}), CLI)
+    ``peers`` as a client, listening nowhere, as ``user`` (its password from the credentials
+    file, generated on first use) unless ``settings.bus`` already names a user. With ``bus.tls``
+    (the default) a ``tcp/`` peer is taken as ``tls/`` and the router is verified with the CA
+    beside the credentials (generated on first use) unless ``bus.root_ca_file`` names one."""
+    peers = list(dict.fromkeys(peers))
+    update: dict = {"listen": [], "mode": "client"}
+    if settings.bus.tls:
+        peers = list(dict.fromkeys(f"tls/{p.removeprefix('tcp/')}" if p.startswith("tcp/") else p for p in peers))
+        if settings.bus.root_ca_file is None:
+            update["root_ca_file"] = access.ensure_tls(access.tls_files(settings)).ca
+    bus = settings.bus.model_copy(update={**update, "connect": peers})
+    return access.as_user(settings.model_copy(update={"bus": bus}), user)
 
 
 def section_env(sections: dict, log_level: str) -> dict[str, str]:
@@ -137,7 +150,8 @@ class Launcher:
                 raise ValueError(f"{stand_in} stands in for {original}: run one of them, not both")
         self.settings = settings
         self.cfg = settings.launcher
-        self.endpoints = endpoints(self.cfg.base_port, SERVICES)
+        self.tls = access.ensure_tls(access.tls_files(settings)) if settings.bus.tls else None
+        self.endpoints = endpoints(self.cfg.base_port, SERVICES, scheme="tls" if self.tls else "tcp")
         self.children: dict[str, Child] = {}
         self._stopping = threading.Event()
         self._lock = threading.Lock()
@@ -156,8 +170,11 @@ class Launcher:
                 HANDOVER_BUS__MULTICAST_SCOUTING="false",
                 HANDOVER_BUS__USER=name,
                 HANDOVER_BUS__PASSWORD=passwords[name],
+                HANDOVER_BUS__TLS="true" if self.tls else "false",
                 PYTHONUNBUFFERED="1",
             )
+            if self.tls is not None:
+                env["HANDOVER_BUS__ROOT_CA_FILE"] = str(self.tls.ca)
             self.children[name] = Child(name, [python, "-m", f"handover.services.{name}"], env, backoff=self.cfg.backoff_initial_s)
 
     def endpoint(self, name: str) -> str:
@@ -172,7 +189,7 @@ class Launcher:
     def open_router(self) -> None:
         """Open the router (or share the one another launcher of this process holds); once."""
         if self._router is None:
-            self._router = access.Router.acquire(self.settings.cell, list(self.endpoints.values()), self.credentials)
+            self._router = access.Router.acquire(self.settings.cell, list(self.endpoints.values()), self.credentials, self.tls)
 
     def start(self) -> None:
         """Open the router (or share the one another launcher of this process holds), then start

@@ -18,6 +18,17 @@ listens on the port. So one router accepts every connection -- each service open
 its own user -- and holds the dictionary and the ACL: in compose the ``zenohd`` container, in
 ``handover up`` a router session inside the launcher. Services listen nowhere.
 
+**TLS** (``tls/`` endpoints, on by default; ``bus.tls=false`` for plain ``tcp/``): usrpwd is
+one-way, so before TLS a service could not tell the router from any process that held its port
+first (a stale or hostile one, which would then read every password-authenticated session's
+traffic and could feed it forged state). Now the router presents a certificate signed by a
+private CA (:func:`ensure_tls`: generated on first use beside the credentials, every file mode
+600, the router's certificate for ``localhost`` and ``127.0.0.1``, in compose ``zenohd`` too),
+and every session verifies it with that CA (``bus.root_ca_file``) before it sends its password:
+a router without the CA's certificate is refused, and the bus is encrypted on the wire. TLS
+authenticates the router only (no client certificates): the services still prove who they are
+with usrpwd, inside the TLS link, and the ACL matches them by username exactly as over tcp.
+
 The ACL is generated from the topic table (:data:`handover.shared.topics.TOPICS`, its
 ``publishers`` and ``askers``), never written by hand: deny by default; every user may
 subscribe to, query the liveliness of and receive anything of its cell; each user may put only
@@ -39,6 +50,7 @@ import secrets
 import stat
 import sys
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 from handover.shared import topics
@@ -125,14 +137,19 @@ def acl(cell: str) -> dict:
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
-def router_json(cell: str, listen: list[str], dictionary_file: Path | str) -> dict:
-    """The router's whole Zenoh configuration (compose writes it as router.json5 for zenohd)."""
+def router_json(cell: str, listen: list[str], dictionary_file: Path | str,
+                tls: tuple[Path | str, Path | str] | None = None) -> dict:
+    """The router's whole Zenoh configuration (compose writes it as router.json5 for zenohd).
+    ``tls``: the router's (certificate, private key), for its ``tls/...`` endpoints."""
+    transport: dict = {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}}
+    if tls is not None:
+        transport["link"] = {"tls": {"listen_certificate": str(tls[0]), "listen_private_key": str(tls[1])}}
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary_file)}}},
+        "transport": transport,
         "access_control": acl(cell),
     }
 
@@ -225,21 +242,221 @@ def as_user(settings: Settings, user: str) -> Settings:
     return settings.model_copy(update={"bus": settings.bus.model_copy(update={"user": user, "password": pw})})
 
 
+# -- TLS: a private CA and the router's certificate --------------------------------------------
+
+
+ROUTER_HOSTS: tuple[str, ...] = ("localhost", "127.0.0.1")
+"""The names the router's certificate holds for ``handover up`` (compose adds ``zenohd``)."""
+_CA_DAYS, _CERT_DAYS, _RENEW_DAYS = 3650, 825, 30
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """The router's TLS material, kept beside the credentials: the private CA (``ca.pem``, which
+    every session verifies the router with, and ``ca.key``, kept to reissue the router's
+    certificate under the same CA) and the router's certificate and key (``router.pem``,
+    ``router.key``). Every file is private (600), like the credentials."""
+
+    ca: Path
+    ca_key: Path
+    cert: Path
+    key: Path
+
+    @classmethod
+    def beside(cls, credentials: Path) -> TlsFiles:
+        d = credentials.parent
+        return cls(d / "ca.pem", d / "ca.key", d / "router.pem", d / "router.key")
+
+
+def tls_files(settings: Settings) -> TlsFiles:
+    """Where ``handover up`` keeps its CA and router certificate: beside :func:`credentials_path`."""
+    return TlsFiles.beside(credentials_path(settings))
+
+
+def ensure_tls(files: TlsFiles, hosts: tuple[str, ...] = ROUTER_HOSTS) -> TlsFiles:
+    """``files``, after generating what is missing (on first use): a private CA, and a router
+    certificate it signs for ``hosts`` (DNS names or IP addresses). A router certificate that
+    lacks one of ``hosts``, is not the CA's, or expires within 30 days is reissued under the same
+    CA, so sessions that trust ``ca.pem`` keep trusting the router. A file that exists but does not
+    parse, or that others may read, is an AccessError naming it (nothing is overwritten then).
+    Takes the same kind of lock as :func:`ensure_credentials`."""
+    files.ca.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    with open(files.ca.with_name(files.ca.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        ca = _load_pair(files.ca, files.ca_key)
+        if ca is None:
+            ca = _new_ca()
+            _write_pair(files.ca, files.ca_key, *ca)
+            log.info("generated the bus's private CA in %s", files.ca)
+        router = _load_pair(files.cert, files.key)
+        if router is None or not _fits(router[0], ca[0], hosts):
+            router = _new_router_cert(ca, hosts)
+            _write_pair(files.cert, files.key, *router)
+            log.info("issued the bus router's certificate for %s in %s", ", ".join(hosts), files.cert)
+    return files
+
+
+def check_tls(files: TlsFiles) -> None:
+    """AccessError naming the first of the router's files that is missing, unreadable, readable
+    by others or malformed, or a certificate its CA did not sign (before a router starts)."""
+    ca = _load_pair(files.ca, None, required=True)
+    router = _load_pair(files.cert, files.key, required=True)
+    assert ca is not None and router is not None
+    if not _signed_by(router[0], ca[0]):
+        raise AccessError(f"the bus router's certificate {files.cert} is not signed by {files.ca}: remove {files.cert} to reissue it")
+
+
+def _load_pair(cert_path: Path, key_path: Path | None, required: bool = False):
+    """(certificate, key) from PEM files, None when either is missing (and not ``required``)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    paths = [p for p in (cert_path, key_path) if p is not None]
+    if not required and not all(p.exists() for p in paths):
+        return None
+    out = []
+    for p in paths:
+        try:
+            mode = stat.S_IMODE(p.stat().st_mode)
+            data = p.read_bytes()
+        except OSError as exc:
+            raise AccessError(f"cannot read the bus TLS file {p}: {exc.strerror}") from None
+        if p == key_path and mode & 0o077:
+            raise AccessError(f"the bus TLS key {p} is readable by others (mode {mode:o}): chmod 600 {p}")
+        try:
+            out.append(serialization.load_pem_private_key(data, None) if p == key_path else x509.load_pem_x509_certificate(data))
+        except (ValueError, TypeError) as exc:
+            raise AccessError(f"the bus TLS file {p} is not a PEM {'private key' if p == key_path else 'certificate'} "
+                              f"({exc}): remove it to have it generated again") from None
+    if key_path is None:
+        return out[0], None
+    cert, key = out
+    if _spki(cert.public_key()) != _spki(key.public_key()):
+        raise AccessError(f"the bus TLS key {key_path} does not belong to the certificate {cert_path}: remove both to have them generated again")
+    return cert, key
+
+
+def _spki(public_key) -> bytes:
+    from cryptography.hazmat.primitives import serialization
+
+    return public_key.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)
+
+
+def _signed_by(cert, ca) -> bool:
+    from cryptography.exceptions import InvalidSignature
+
+    try:
+        cert.verify_directly_issued_by(ca)
+        return True
+    except (InvalidSignature, ValueError, TypeError):  # a bad signature, another issuer, another kind of key
+        return False
+
+
+def _fits(cert, ca, hosts: tuple[str, ...]) -> bool:
+    """The router certificate is the CA's, names every one of ``hosts`` and is valid for a while yet."""
+    import datetime
+
+    from cryptography import x509
+
+    if not _signed_by(cert, ca):
+        return False
+    if cert.not_valid_after_utc - datetime.datetime.now(datetime.UTC) < datetime.timedelta(days=_RENEW_DAYS):
+        return False
+    try:
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return False
+    have = {str(n) for n in san.get_values_for_type(x509.DNSName)} | {str(a) for a in san.get_values_for_type(x509.IPAddress)}
+    return set(hosts) <= have
+
+
+def _new_ca():
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"handover bus CA {secrets.token_hex(4)}")])
+    ski = x509.SubjectKeyIdentifier.from_public_key(key.public_key())
+    builder = (_cert_builder(name, name, key.public_key(), _CA_DAYS)
+               .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+               .add_extension(x509.KeyUsage(digital_signature=False, content_commitment=False, key_encipherment=False,
+                                            data_encipherment=False, key_agreement=False, key_cert_sign=True, crl_sign=True,
+                                            encipher_only=False, decipher_only=False), critical=True)
+               .add_extension(ski, critical=False))
+    return _sign(builder, key), key
+
+
+def _new_router_cert(ca, hosts: tuple[str, ...]):
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    ca_cert, ca_key = ca
+    key = ec.generate_private_key(ec.SECP256R1())
+    names: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            names.append(x509.DNSName(h))
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, hosts[0])])
+    builder = (_cert_builder(subject, ca_cert.subject, key.public_key(), _CERT_DAYS)
+               .add_extension(x509.SubjectAlternativeName(names), critical=False)
+               .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+               .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=False, key_encipherment=False,
+                                            data_encipherment=False, key_agreement=False, key_cert_sign=False, crl_sign=False,
+                                            encipher_only=False, decipher_only=False), critical=True)
+               .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False))
+    return _sign(builder, ca_key), key
+
+
+def _cert_builder(subject, issuer, public_key, days: int):
+    import datetime
+
+    from cryptography import x509
+
+    now = datetime.datetime.now(datetime.UTC)
+    return (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer).public_key(public_key)
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(now + datetime.timedelta(days=days)))
+
+
+def _sign(builder, key):
+    from cryptography.hazmat.primitives import hashes
+
+    return builder.sign(key, hashes.SHA256())
+
+
+def _write_pair(cert_path: Path, key_path: Path, cert, key) -> None:
+    from cryptography.hazmat.primitives import serialization
+
+    _write_private(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                               serialization.NoEncryption()).decode())
+    _write_private(cert_path, cert.public_bytes(serialization.Encoding.PEM).decode())
+
+
 # -- the router -------------------------------------------------------------------------------
 
 
 class Router:
     """A Zenoh router session that admits only the users of ``dictionary`` and enforces
-    :func:`acl` for ``cell``; it lives as long as its holders (see :meth:`acquire`)."""
+    :func:`acl` for ``cell``; it lives as long as its holders (see :meth:`acquire`). With ``tls``
+    its ``tls/...`` endpoints present the router certificate of those files."""
 
     _shared: dict[tuple[str, ...], tuple[Router, int]] = {}
     _lock = threading.Lock()
 
-    def __init__(self, cell: str, listen: list[str], dictionary: Path):
+    def __init__(self, cell: str, listen: list[str], dictionary: Path, tls: TlsFiles | None = None):
         import zenoh
 
         read_credentials(dictionary)  # a clear error now, rather than a router that admits nobody
-        conf = zenoh.Config.from_json5(json.dumps(router_json(cell, listen, dictionary)))
+        if tls is not None:
+            check_tls(tls)  # ... or one whose TLS handshake fails for every client
+        conf = zenoh.Config.from_json5(json.dumps(router_json(cell, listen, dictionary, None if tls is None else (tls.cert, tls.key))))
         try:
             self.session = zenoh.open(conf)
         except Exception as exc:  # zenoh raises ZError; its message says which endpoint failed
@@ -247,14 +464,14 @@ class Router:
         self.listen = list(listen)
 
     @classmethod
-    def acquire(cls, cell: str, listen: list[str], dictionary: Path) -> Router:
+    def acquire(cls, cell: str, listen: list[str], dictionary: Path, tls: TlsFiles | None = None) -> Router:
         """The router of this process on ``listen``, opened by the first caller: two launchers of
         one run (``handover run`` has one for the loop, one for the replay) share it."""
         key = (cell, *listen)
         with cls._lock:
             router, n = cls._shared.get(key, (None, 0))
             if router is None:
-                router = cls(cell, listen, dictionary)
+                router = cls(cell, listen, dictionary, tls)
             cls._shared[key] = (router, n + 1)
             return router
 
@@ -279,18 +496,28 @@ class Router:
 # -- compose ----------------------------------------------------------------------------------
 
 
-def write_compose_keys(out: Path, cell: str, listen: str = "tcp/0.0.0.0:7447", owner: tuple[int, int] | None = None) -> None:
-    """What compose's ``bus-keys`` job writes: ``out/router/{credentials,router.json5}`` for zenohd
-    and ``out/<user>/password`` for each user (each service's folder is its own volume, so a
-    container sees its own password only). Existing passwords are kept."""
+COMPOSE_HOSTS: tuple[str, ...] = ("zenohd", *ROUTER_HOSTS)
+"""The names zenohd's certificate holds: its compose hostname, and the host's loopback (its published port)."""
+
+
+def write_compose_keys(out: Path, cell: str, listen: str = "tls/0.0.0.0:7447", owner: tuple[int, int] | None = None) -> None:
+    """What compose's ``bus-keys`` job writes: ``out/router/{credentials,router.json5}`` for zenohd,
+    with a ``tls/`` ``listen`` its CA and certificate (:class:`TlsFiles`, for :data:`COMPOSE_HOSTS`),
+    and ``out/<user>/password`` (plus ``ca.pem``, the CA to verify zenohd with) for each user (each
+    service's folder is its own volume, so a container sees its own password only). Existing
+    passwords, CA and certificate are kept."""
     router = out / "router"
     router.mkdir(parents=True, exist_ok=True)
     creds = ensure_credentials(router / "credentials")
-    conf = router_json(cell, [listen], "/keys/credentials")
+    tls = ensure_tls(TlsFiles.beside(router / "credentials"), COMPOSE_HOSTS) if listen.startswith("tls/") else None
+    conf = router_json(cell, [listen], "/keys/credentials", None if tls is None else ("/keys/router.pem", "/keys/router.key"))
     _write_private(router / "router.json5", json.dumps(conf, indent=2) + "\n")
+    ca = None if tls is None else tls.ca.read_text()
     for user, pw in creds.items():
         if (out / user).is_dir():
             _write_private(out / user / "password", pw + "\n", owner)
+            if ca is not None:
+                _write_private(out / user / "ca.pem", ca, owner)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -301,6 +528,7 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("compose", help="write the router's configuration and every user's password")
     c.add_argument("--out", type=Path, required=True)
     c.add_argument("--owner", help="uid:gid that owns the users' password files (the image's user)")
+    c.add_argument("--listen", default="tls/0.0.0.0:7447", help="zenohd's endpoint; a tls/ one gets the CA and certificate (default %(default)s)")
     sub.add_parser("acl", help="print the access-control list of this cell")
     args = p.parse_args(argv)
     cell = Settings().cell
@@ -309,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(acl(cell), indent=2))
             return 0
         owner = tuple(int(x) for x in args.owner.split(":")) if args.owner else None
-        write_compose_keys(args.out, cell, owner=owner)  # type: ignore[arg-type]
+        write_compose_keys(args.out, cell, args.listen, owner=owner)  # type: ignore[arg-type]
     except (AccessError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

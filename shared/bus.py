@@ -44,7 +44,10 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     """The Zenoh configuration for these settings (explicit endpoints, no surprises). With
     ``bus.user`` set the session authenticates as that user (:mod:`handover.shared.access`): the
     routers of ``handover up`` and compose refuse a connection without valid credentials. A user
-    without a password raises :class:`~handover.shared.access.AccessError`, saying what to set."""
+    without a password raises :class:`~handover.shared.access.AccessError`, saying what to set.
+    With ``bus.root_ca_file`` set its ``tls/`` links verify the router's certificate with that CA; a
+    ``tls/`` endpoint to connect to without it is an AccessError too (the router's certificate is
+    signed by the project's private CA, which no system trust store holds)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(bus.mode))
     conf.insert_json5("listen/endpoints", json.dumps(bus.listen))
@@ -56,6 +59,11 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     auth = access.usrpwd(bus)
     if auth is not None:
         conf.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    if bus.root_ca_file is not None:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(bus.root_ca_file)))
+    elif any(ep.startswith("tls/") for ep in bus.connect):
+        raise access.AccessError(f"{', '.join(ep for ep in bus.connect if ep.startswith('tls/'))}: a tls/ endpoint needs the router's "
+                                 "CA to verify it with: set HANDOVER_BUS__ROOT_CA_FILE")
     return conf
 
 

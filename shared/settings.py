@@ -47,6 +47,16 @@ class BusSettings(Section):
         description="`handover up`'s user:password dictionary, one generated password per service and the CLI, written on first "
         "use (mode 600); default <cache_dir>/bus/credentials",
     )
+    tls: bool = Field(
+        default=True,
+        description="`handover up`'s router listens on tls/ endpoints and the sessions joining it verify its certificate (a private "
+        "CA and the router's certificate generated on first use beside credentials_file, mode 600); false: plain tcp/ endpoints",
+    )
+    root_ca_file: Path | None = Field(
+        default=None,
+        description="the CA certificate (PEM) this session verifies the router's certificate with on tls/ endpoints (compose mounts "
+        "one per service; `handover up` hands its own to the services)",
+    )
 
     @model_validator(mode="after")
     def _user_has_a_password(self) -> BusSettings:
@@ -55,6 +65,8 @@ class BusSettings(Section):
             raise ValueError(f"bus user {self.user!r} has no password: set HANDOVER_BUS__PASSWORD or HANDOVER_BUS__PASSWORD_FILE")
         if self.password_file is not None and not self.password_file.is_file():
             raise ValueError(f"bus.password_file {self.password_file} is not a file")
+        if self.root_ca_file is not None and not self.root_ca_file.is_file():
+            raise ValueError(f"bus.root_ca_file {self.root_ca_file} is not a file")
         return self
 
 

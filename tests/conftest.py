@@ -64,15 +64,16 @@ def bus_pair(cell):
 
 @pytest.fixture
 def empty_router(tmp_path):
-    """A bus router with access control and no service on it, as ``handover up`` holds one: a
-    CLI joins it (cell ``nobody``, credentials under ``tmp_path``) and finds no one alive.
-    Yields (endpoint, the HANDOVER_CACHE_DIR to give the CLI)."""
+    """A bus router with access control and no service on it, as ``handover up`` holds one (on
+    TLS): a CLI joins it (cell ``nobody``, credentials and CA under ``tmp_path``) and finds no one
+    alive. Yields (endpoint, the HANDOVER_CACHE_DIR to give the CLI)."""
     from handover.shared import access
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{free_port()}"
     path = access.credentials_path(Settings(cache_dir=tmp_path))
     access.ensure_credentials(path)
-    router = access.Router.acquire("nobody", [endpoint], path)
+    tls = access.ensure_tls(access.tls_files(Settings(cache_dir=tmp_path)))
+    router = access.Router.acquire("nobody", [endpoint], path, tls)
     try:
         yield endpoint, str(tmp_path)
     finally:

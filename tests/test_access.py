@@ -2,7 +2,10 @@
 
 A router built by :mod:`handover.shared.access` (user/password dictionary + the ACL generated
 from the topic table) listens on a free port; peers join it in peer mode with multicast off, as
-a service, the CLI, or an intruder without (or with someone else's) credentials.
+a service, the CLI, or an intruder without (or with someone else's) credentials. Every test of
+the router runs twice: over plain tcp, and over TLS (the router's certificate from the generated
+CA, which every session, intruders too, verifies it with), where usrpwd and the ACL must hold
+just the same. tests/test_bus_tls.py checks what TLS itself adds.
 """
 
 import json
@@ -22,28 +25,29 @@ from handover.shared.settings import BusSettings, Settings
 SETTLE_S = 0.5  # for declarations to reach the router and back
 
 
-@pytest.fixture
-def router(cell, tmp_path):
-    """A router for ``cell``; yields (port, credentials)."""
+@pytest.fixture(params=["tcp", "tls"])
+def router(cell, tmp_path, request):
+    """A router for ``cell`` on plain tcp or on TLS; yields (endpoint, credentials, CA or None)."""
     creds = access.ensure_credentials(tmp_path / "bus" / "credentials")
-    port = free_port()
-    r = access.Router(cell, [f"tcp/127.0.0.1:{port}"], tmp_path / "bus" / "credentials")
-    yield port, creds
+    tls = access.ensure_tls(access.TlsFiles.beside(tmp_path / "bus" / "credentials")) if request.param == "tls" else None
+    endpoint = f"{request.param}/127.0.0.1:{free_port()}"
+    r = access.Router(cell, [endpoint], tmp_path / "bus" / "credentials", tls)
+    yield endpoint, creds, None if tls is None else tls.ca
     r.close()
 
 
 @pytest.fixture
 def join(cell, router):
     """``join(user, service=None, password=None)``: a Bus on the router, as ``user`` (None: no credentials)."""
-    port, creds = router
+    endpoint, creds, ca = router
     opened = []
 
     def _join(user, service=None, password=None, mode=None):
         """A user joins as a client, as the services do; an intruder (no or a wrong password) as a
         peer, as the tester did: a peer's session opens even when every connection is refused."""
-        bus_settings = BusSettings(connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False, user=user,
+        bus_settings = BusSettings(connect=[endpoint], multicast_scouting=False, user=user,
                                    mode=mode or ("client" if user and not password else "peer"),
-                                   password=password or (creds[user] if user else None))
+                                   password=password or (creds[user] if user else None), root_ca_file=ca)
         bus = Bus(Settings(cell=cell, bus=bus_settings), service or user or "intruder")
         opened.append(bus)
         return bus
@@ -102,7 +106,7 @@ def test_a_wrong_password_is_refused(join):
     forger.publish(topics.ROBOT_COMMAND, _command(1, "estop"))
     time.sleep(SETTLE_S)
     assert got == [] and not _connected(forger)
-    with pytest.raises(BusError, match="cannot join the bus at tcp/127.0.0.1:.* as tasker"):
+    with pytest.raises(BusError, match="cannot join the bus at t[cl][ps]/127.0.0.1:.* as tasker"):
         join("tasker", password="not-the-password", mode="client")  # a client that is refused says so
 
 

@@ -40,7 +40,7 @@ def test_status_with_nothing_up_says_so_and_fails(tmp_path):
                    env={"HANDOVER_CACHE_DIR": str(tmp_path)})
     assert out.returncode == 1
     got = json.loads(out.stdout)
-    assert got["services"] == [] and f"tcp/127.0.0.1:{port}" in got["error"]  # no router there to join
+    assert got["services"] == [] and f"tls/127.0.0.1:{port}" in got["error"]  # no router there to join (tcp/ is taken as tls/)
     assert "no bus to join" in out.stderr and "Traceback" not in out.stderr
 
 

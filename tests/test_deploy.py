@@ -40,13 +40,13 @@ def test_router_and_one_container_per_service(compose):
     services = compose["services"]
     assert set(services) == {*NOT_SERVICES, *ALL_SERVICES}  # franka too, in its profile
     assert services["zenohd"]["image"].startswith("eclipse/zenoh:")
-    assert "tcp/0.0.0.0:7447" in services["zenohd"]["command"]
+    assert "tls/0.0.0.0:7447" in services["zenohd"]["command"]
     for name in SERVICES:
         svc = services[name]
         assert svc["image"] == "handover:latest" and svc["build"]["context"] == str(ROOT)
         assert svc["restart"] in ("unless-stopped", "always", "on-failure")
         assert "zenohd" in svc["depends_on"]
-        assert svc["environment"]["HANDOVER_BUS__CONNECT"] == '["tcp/zenohd:7447"]'
+        assert svc["environment"]["HANDOVER_BUS__CONNECT"] == '["tls/zenohd:7447"]'
 
 
 def _mounts(svc) -> dict[str, str]:
@@ -79,6 +79,7 @@ def test_the_router_requires_credentials_and_each_service_has_only_its_own(compo
         own = {"/run/handover-bus": f"bus-{name}", **({"/var/lib/handover": "panel-data"} if name == "panel" else {})}
         assert _mounts(svc) == own, f"{name} must see its own password only"
         assert env["HANDOVER_BUS__PASSWORD_FILE"] == "/run/handover-bus/password"
+        assert env["HANDOVER_BUS__ROOT_CA_FILE"] == "/run/handover-bus/ca.pem"  # zenohd's CA, from the same volume
         assert "HANDOVER_BUS__PASSWORD" not in env  # never a password in the compose file
         assert svc["depends_on"]["bus-keys"]["condition"] == "service_completed_successfully"
     assert set(compose["volumes"]) == {"bus-router", *(f"bus-{s}" for s in ALL_SERVICES), "panel-data"}
@@ -101,22 +102,24 @@ def test_the_key_job_writes_a_router_config_that_admits_each_service(compose, tm
         (tmp_path / s).mkdir()
     monkeypatch.setenv("HANDOVER_CELL", cell)
     assert access.main(["compose", "--out", str(tmp_path)]) == 0
-    assert access.main(["compose", "--out", str(tmp_path)]) == 0  # a second start keeps the passwords
+    ca = (tmp_path / "router" / "ca.pem").read_text()
+    assert access.main(["compose", "--out", str(tmp_path)]) == 0  # a second start keeps the passwords and the CA
+    assert (tmp_path / "router" / "ca.pem").read_text() == ca
     creds = access.read_credentials(tmp_path / "router" / "credentials")
     for s in SERVICES:
         pw = tmp_path / s / "password"
         assert pw.read_text().strip() == creds[s] and pw.stat().st_mode & 0o077 == 0
+        assert (tmp_path / s / "ca.pem").read_text() == ca and (tmp_path / s / "ca.pem").stat().st_mode & 0o077 == 0
     conf = json.loads((tmp_path / "router" / "router.json5").read_text())
     assert conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == "/keys/credentials"
-    assert conf["access_control"] == access.acl(cell) and conf["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
-    port = free_port()
-    conf["listen"]["endpoints"] = [f"tcp/127.0.0.1:{port}"]
-    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "router" / "credentials")
-    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+    assert conf["transport"]["link"]["tls"] == {"listen_certificate": "/keys/router.pem", "listen_private_key": "/keys/router.key"}
+    assert conf["access_control"] == access.acl(cell) and conf["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(_local(conf, tmp_path, port := free_port()))))
     try:
         def join(user):
-            return Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user=user,
-                                                           password_file=tmp_path / user / "password")), user)
+            return Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tls/127.0.0.1:{port}"], user=user,
+                                                           password_file=tmp_path / user / "password",
+                                                           root_ca_file=tmp_path / user / "ca.pem")), user)
 
         with join("tasker") as tasker, join("panel") as panel, join("planner") as planner:
             got = []
@@ -131,10 +134,19 @@ def test_the_key_job_writes_a_router_config_that_admits_each_service(compose, tm
             assert [c.stamp_ns for c in got] == [2]
         (tmp_path / "wrong").write_text("nope\n")
         with pytest.raises(BusError, match="as tasker"):
-            Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user="tasker",
-                                                    password_file=tmp_path / "wrong")), "tasker")
+            Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tls/127.0.0.1:{port}"], user="tasker",
+                                                    password_file=tmp_path / "wrong", root_ca_file=tmp_path / "tasker" / "ca.pem")), "tasker")
     finally:
         router.close()
+
+
+def _local(conf: dict, keys: Path, port: int) -> dict:
+    """zenohd's configuration as bus-keys wrote it, run here: on a loopback port, with the files
+    of ``keys/router`` where zenohd has them at /keys."""
+    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(keys / "router" / "credentials")
+    conf["transport"]["link"]["tls"] = {k: v.replace("/keys/", f"{keys}/router/") for k, v in conf["transport"]["link"]["tls"].items()}
+    return conf
 
 
 def test_the_panel_port_is_published(compose):
@@ -179,12 +191,12 @@ def test_every_environment_variable_is_a_real_setting(compose, monkeypatch):
                 monkeypatch.delenv(k)
         for k, v in handover.items():
             monkeypatch.setenv(k, v)
-        monkeypatch.setattr(Path, "is_file", lambda p: str(p) == "/run/handover-bus/password" or os.path.isfile(p))
+        monkeypatch.setattr(Path, "is_file", lambda p: str(p) in ("/run/handover-bus/password", "/run/handover-bus/ca.pem") or os.path.isfile(p))
         s = Settings()  # the values themselves validate (the mounted password file exists in the container only)
         monkeypatch.undo()
         assert s.bus.user == name
         # franka is on the host's network (libfranka's UDP): it reaches the router's published port
-        router = ["tcp/127.0.0.1:7447"] if name == "franka" else ["tcp/zenohd:7447"]
+        router = ["tls/127.0.0.1:7447"] if name == "franka" else ["tls/zenohd:7447"]
         assert s.bus.connect == router and s.bus.multicast_scouting is False
 
 
@@ -375,7 +387,7 @@ def test_what_the_panel_writes_goes_to_its_volume_and_the_image_prepares_it(comp
     svc = compose["services"]["panel"]
     for k, v in svc["environment"].items():
         monkeypatch.setenv(k, v)
-    monkeypatch.setattr(Path, "is_file", lambda p: str(p) == "/run/handover-bus/password" or os.path.isfile(p))
+    monkeypatch.setattr(Path, "is_file", lambda p: str(p) in ("/run/handover-bus/password", "/run/handover-bus/ca.pem") or os.path.isfile(p))
     s = Settings()
     monkeypatch.undo()
     volume_dirs = [t for t, v in _mounts(svc).items() if v == "panel-data"]
@@ -424,15 +436,13 @@ def test_each_service_is_healthy_while_its_own_heartbeat_reaches_the_router(comp
     monkeypatch.setenv("HANDOVER_CELL", cell)
     assert access.main(["compose", "--out", str(tmp_path)]) == 0
     conf = json.loads((tmp_path / "router" / "router.json5").read_text())
-    port = free_port()
-    conf["listen"]["endpoints"] = [f"tcp/127.0.0.1:{port}"]
-    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(tmp_path / "router" / "credentials")
-    router = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
-    endpoint = f'["tcp/127.0.0.1:{port}"]'
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(_local(conf, tmp_path, port := free_port()))))
+    endpoint = f'["tls/127.0.0.1:{port}"]'
 
     def beat(user: str, stop: threading.Event) -> threading.Thread:
-        bus = Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user=user,
-                                                      password_file=tmp_path / user / "password")), user)
+        bus = Bus(Settings(cell=cell, bus=BusSettings(mode="client", connect=[f"tls/127.0.0.1:{port}"], user=user,
+                                                      password_file=tmp_path / user / "password",
+                                                      root_ca_file=tmp_path / user / "ca.pem")), user)
 
         def run():
             with bus:
@@ -446,7 +456,8 @@ def test_each_service_is_healthy_while_its_own_heartbeat_reaches_the_router(comp
         return t
 
     env = {**services["planner"]["environment"], "HANDOVER_BUS__CONNECT": endpoint,
-           "HANDOVER_BUS__PASSWORD_FILE": str(tmp_path / "planner" / "password"), "HANDOVER_HEARTBEAT_S": "0.5"}
+           "HANDOVER_BUS__PASSWORD_FILE": str(tmp_path / "planner" / "password"), "HANDOVER_HEARTBEAT_S": "0.5",
+           "HANDOVER_BUS__ROOT_CA_FILE": str(tmp_path / "planner" / "ca.pem")}
     planner, tasker = threading.Event(), threading.Event()
     try:
         threads = [beat("planner", planner), beat("tasker", tasker)]
@@ -559,13 +570,13 @@ def test_the_franka_profile_runs_the_driver_in_robot_sims_place_with_its_host(co
     assert franka["network_mode"] == "host" and franka["command"] == ["python", "-m", "handover.services.franka"]
     env = franka["environment"]
     assert env["HANDOVER_FRANKA__HOST"] == "172.16.0.2"  # the usual address of Franka's control interface
-    assert env["HANDOVER_FRANKA__MODEL"] == "panda" and env["HANDOVER_BUS__CONNECT"] == '["tcp/127.0.0.1:7447"]'
+    assert env["HANDOVER_FRANKA__MODEL"] == "panda" and env["HANDOVER_BUS__CONNECT"] == '["tls/127.0.0.1:7447"]'
     required = compose["services"]["panel"]["environment"]["HANDOVER_PANEL__REQUIRED"]
     assert yaml.safe_load(required) == Settings().panel.required  # the panel's default: robot_sim
     cfg = _config(FRANKA_HOST="10.0.0.7", FRANKA_MODEL="fr3", ROBOT_SERVICE="franka", ZENOH_HOST_PORT="17447")
     env = cfg["services"]["franka"]["environment"]
     assert env["HANDOVER_FRANKA__HOST"] == "10.0.0.7" and env["HANDOVER_FRANKA__MODEL"] == "fr3"
-    assert env["HANDOVER_BUS__CONNECT"] == '["tcp/127.0.0.1:17447"]'
+    assert env["HANDOVER_BUS__CONNECT"] == '["tls/127.0.0.1:17447"]'
     assert yaml.safe_load(cfg["services"]["panel"]["environment"]["HANDOVER_PANEL__REQUIRED"])[-1] == "franka"
     # the image's install step, as the build runs it: franky only when asked
     bin_ = tmp_path / "bin"
@@ -593,7 +604,7 @@ def test_the_ros_profile_runs_the_bridge_with_foxglove_on_loopback(compose, tmp_
     assert bridge["build"]["args"]["ROS_BRIDGE"] == "true" and "ROS_BRIDGE" not in compose["services"]["panel"]["build"]["args"]
     assert bridge["command"] == ["python", "-m", "handover.services.ros_bridge"]
     env = bridge["environment"]
-    assert env["HANDOVER_BUS__CONNECT"] == '["tcp/zenohd:7447"]' and env["HANDOVER_ROS_BRIDGE__FOXGLOVE_HOST"] == "0.0.0.0"
+    assert env["HANDOVER_BUS__CONNECT"] == '["tls/zenohd:7447"]' and env["HANDOVER_ROS_BRIDGE__FOXGLOVE_HOST"] == "0.0.0.0"
     port = int(env["HANDOVER_ROS_BRIDGE__FOXGLOVE_PORT"])
     assert bridge["ports"] == [f"127.0.0.1:8765:{port}/tcp"]
     assert _config(FOXGLOVE_HOST_PORT="18765", ROS_DOMAIN_ID="7")["services"]["ros_bridge"]["environment"][
