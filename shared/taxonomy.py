@@ -112,6 +112,11 @@ class CanonicalFrame:
     """Typical block centre (m) in the right wrist frame of a 19 cm hand: where the block is
     taken to be when nothing measured it."""
     reasoning: str
+    aim: float = 0.0
+    """Where across the approach the pads centre, as a fraction of the block's height: the TCP
+    moves this far times the block's vertical extent along up as seen across the approach
+    (negative: down), but never out of the block (AIM_INSET): the pads' centre stays on it. 0
+    puts the pads on the approach line through the block's centre."""
 
 
 def _unit(v) -> tuple[float, float, float]:
@@ -160,8 +165,12 @@ CANONICAL_FRAMES: dict[str, CanonicalFrame] = {
             "the hand, 45 deg between the bottom face and the outer face (approach (-1, 0, 1) "
             "in G: up and towards the hand), which keeps it under the pinch and, unlike a grasp "
             "straight from below, keeps its body out of the space between the block and the "
-            "table; it closes across (y_G), on the faces the thumb and fingertips leave free."
+            "table; it closes across (y_G), on the faces the thumb and fingertips leave free. Its "
+            "pads centre on the lower, free half of those faces (aim -1/4: the free half's middle), "
+            "not on the block's centre, where their upper edge and the fingertips behind them meet "
+            "the person's fingertips that pinch the upper half and overhang the side faces."
         ),
+        aim=-0.25,
     ),
     "pinch-side": CanonicalFrame(
         "pinch-side",
@@ -263,6 +272,21 @@ def extent_along(R_block: np.ndarray, size: np.ndarray, u: np.ndarray) -> float:
     return float(np.abs(R_block.T @ u) @ size)
 
 
+AIM_INSET = 0.002
+"""How far (m) inside the block's faces an aimed TCP stays: the pads' centre stays on the block."""
+
+
+def _inside(p: np.ndarray, d: np.ndarray, want: float, R_block: np.ndarray, size: np.ndarray) -> float:
+    """The longest step (m, at most ``want``) from ``p`` (relative to the block's centre) along
+    unit ``d`` that keeps it AIM_INSET inside the box of axes ``R_block`` and extents ``size``."""
+    pl, dl, half = R_block.T @ p, R_block.T @ d, np.maximum(0.5 * np.asarray(size) - AIM_INSET, 0.0)
+    step = want
+    for k in range(3):
+        if abs(dl[k]) > 1e-12:
+            step = min(step, (half[k] - math.copysign(1.0, dl[k]) * pl[k]) / abs(dl[k]))
+    return max(0.0, step)
+
+
 def canonical_grasp(label: str, T_base_wrist, side: str = "right", object_pose=None, object_size=None,
                     up=UP) -> GraspPose:
     """The canonical grasp of a holding class for a hand at ``T_base_wrist`` (wrist frame, see
@@ -275,10 +299,11 @@ def canonical_grasp(label: str, T_base_wrist, side: str = "right", object_pose=N
     (seen along the approach) when a block pose is given: a parallel gripper must close across
     two parallel faces, and across a diagonal a 6 cm cube needs 8.5 cm, more than the Franka
     opens. The TCP is on the approach line through the block's centre, ``depth`` past the face
-    the gripper meets, and the opening is the block's extent along the closing axis plus
-    GRASP_CLEARANCE. Without a block pose the block is taken at the class's nominal place, a
-    4 cm cube (or ``object_size``) aligned with the wrist frame. Raises ValueError for an
-    empty-hand class or bad input."""
+    the gripper meets (a class with an ``aim`` moves it across the approach, onto the free part
+    of the block: pinch-top's lower half), and the opening is the block's extent along the
+    closing axis plus GRASP_CLEARANCE. Without a block pose the block is taken at the class's
+    nominal place, a 4 cm cube (or ``object_size``) aligned with the wrist frame. Raises
+    ValueError for an empty-hand class or bad input."""
     if label not in GRASP_CLASSES:
         raise ValueError(f"unknown grasp class {label!r}; expected one of {', '.join(GRASP_CLASSES)}")
     if label not in HOLDING_CLASSES:
@@ -314,6 +339,10 @@ def canonical_grasp(label: str, T_base_wrist, side: str = "right", object_pose=N
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2] = x, y, z
     T[:3, 3] = c - z * (0.5 * deep - depth)
+    across_up = G[:, 2] - (G[:, 2] @ z) * z  # up, seen across the approach
+    if spec.aim and np.linalg.norm(across_up) > 1e-6:
+        d = math.copysign(1.0, spec.aim) * across_up / np.linalg.norm(across_up)
+        T[:3, 3] += _inside(T[:3, 3] - c, d, abs(spec.aim) * extent_along(Rb, size, G[:, 2]), Rb, size) * d
     width = min(GRIPPER_MAX_WIDTH, extent_along(Rb, size, y) + GRASP_CLEARANCE)
     return GraspPose(T, width)
 

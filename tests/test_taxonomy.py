@@ -143,3 +143,39 @@ def test_the_people_the_world_draws_do_not_depend_on_the_robots_grasp_depth(monk
         np.testing.assert_array_equal(s0, s1)
         np.testing.assert_array_equal(c0, c1)
         np.testing.assert_array_equal(a0, a1)
+
+
+def test_pinch_top_centres_its_pads_on_the_free_lower_half_and_clears_the_fingers_by_more(monkeypatch):
+    """Pinch-top's ``aim``: the person's fingertips pinch the block's upper half, so the pads
+    move down across the approach, onto the lower half, and stay on the block. Against the
+    drawn hands (the world's hand model, not the tracker's), the fingers closed on the block
+    then keep farther from the person's fingers than with the pads on the approach line through
+    the block's centre."""
+    import dataclasses
+
+    from handover.shared import panda, taxonomy
+
+    def clearances():
+        rng = np.random.default_rng(7)
+        out = []
+        for k in range(24):
+            side = ("right", "left")[k % 2]
+            sc = random_scene(rng, subject(3, k), "pinch-top", side)
+            st, T_obj = sc.hands[side], sc.object_pose(side)
+            g = canonical_grasp("pinch-top", st.T_base_wrist, side, T_obj, st.pose.block.size)
+            local = np.linalg.inv(T_obj) @ np.append(g.pose[:3, 3], 1.0)
+            assert np.all(np.abs(local[:3]) <= st.pose.block.half + 1e-9), "the TCP left the block"
+            across = taxonomy.extent_along(T_obj[:3, :3], np.asarray(st.pose.block.size), g.pose[:3, 1])
+            skin = sc.hand_skin(side)
+            out.append((panda.gripper_min_distance(g.pose, across, skin.capsule_list(), skin.sphere_list()),
+                        g.pose[2, 3] - T_obj[2, 3]))
+        return np.array(out)
+
+    aimed = clearances()
+    assert CANONICAL_FRAMES["pinch-top"].aim < 0 and np.all(aimed[:, 1] < 0)  # below the block's centre
+    monkeypatch.setitem(taxonomy.CANONICAL_FRAMES, "pinch-top", dataclasses.replace(CANONICAL_FRAMES["pinch-top"], aim=0.0))
+    centred = clearances()
+    assert np.all(aimed[:, 1] <= centred[:, 1] + 1e-9)
+    assert aimed[:, 0].min() > 0.0
+    assert np.percentile(aimed[:, 0], 10) > np.percentile(centred[:, 0], 10) + 0.003
+    assert np.median(aimed[:, 0]) > np.median(centred[:, 0]) + 0.003
