@@ -119,9 +119,11 @@ def examples(cell: str = "cell0") -> dict[type[m.Message], m.Message]:
         m.TrialRecord(**common, trial_id="trial-1", method="ours", scenario="fuzz", outcome="success", planning_success_rate=1.0,
                       grasp_success_rate=1.0, action_execution_s=3.0, total_execution_s=5.0, trial_duration_s=6.0, plans_followed=1,
                       object_position=(0.5, 0.0, 0.3), ticks=60),
+        m.TrialsQuery(**common),
         m.ServiceStatus(**common, service="franka", pid=1, uptime_s=2.5, msgs_in=3, msgs_out=4, decode_errors={"DepthFrame": 1},
                         last_error="none", detail={"rate_hz": 100.0, "mode": "idle", "n": 3}),
     ]
+    msgs.append(m.TrialBacklog(**common, records=[x for x in msgs if isinstance(x, m.TrialRecord)]))
     return {type(x): x for x in msgs}
 
 

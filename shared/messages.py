@@ -486,6 +486,21 @@ class TrialRecord(Message):
     ticks: int = Field(default=0, ge=0, description="executive ticks the trial lasted")
 
 
+TRIAL_BACKLOG_MAX = 64
+"""The tasker's most recent records it keeps for a panel that missed them (``tasker/trials``)."""
+
+
+class TrialsQuery(Message):
+    """A panel asks the tasker for the records it published lately (``tasker/trials``): one that
+    was down while a trial ended never heard that record on ``trial``, which is put once."""
+
+
+class TrialBacklog(Message):
+    """The tasker's reply on ``tasker/trials``: its latest records, oldest first."""
+
+    records: list[TrialRecord] = Field(default_factory=list, max_length=TRIAL_BACKLOG_MAX)
+
+
 class ServiceStatus(Message):
     """A service's heartbeat, once a second."""
 
@@ -515,6 +530,8 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         TaskerState,
         Control,
         TrialRecord,
+        TrialsQuery,
+        TrialBacklog,
         ServiceStatus,
     )
 }

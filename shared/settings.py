@@ -96,6 +96,11 @@ class PanelSettings(Section):
     trials_db: Path | None = Field(default=None, description="SQLite file of the finished trials; default <cache_dir>/runs/panel-<cell>.sqlite3; ':memory:' keeps them for this run only")
     trials_rate_hz: float = Field(default=1.0, gt=0, le=100, description="trial records accepted per second on average (a trial lasts seconds); more are refused and counted")
     trials_burst: int = Field(default=10, ge=1, le=1000, description="trial records accepted at once before trials_rate_hz applies")
+    catch_up_s: float = Field(
+        default=5.0, ge=0, le=3600,
+        description="how often the panel asks the tasker for its latest trial records (tasker/trials), to take those it missed "
+        "while it was down; also once at start; 0: never",
+    )
     events_period_s: float = Field(default=0.2, gt=0, le=5, description="shortest interval between two live updates")
 
 

@@ -82,10 +82,12 @@ TASKER_STATE = Topic("tasker/state", m.TaskerState, publishers=("tasker",), late
 CONTROL = Topic("control", m.Control, publishers=("panel", CLI))
 """Steers the executive (start, estop, reset...): only the panel and the CLI's control."""
 TRIAL = Topic("trial", m.TrialRecord, publishers=("tasker",))
+TRIALS = Topic("tasker/trials", m.TrialsQuery, reply=m.TrialBacklog, publishers=("tasker",), askers=("panel", CLI))
+"""A queryable: the tasker's latest records, for a panel that was down when they were put on ``trial``."""
 STATUS = Topic("status", m.ServiceStatus, per_service=True, latest=True)
 
 TOPICS: tuple[Topic, ...] = (DEPTH, CAMERA_INFO, BODY, TRUTH, GRASP, PLAN, ROBOT_STATE, ROBOT_COMMAND, TASKER_STATE, CONTROL, TRIAL,
-                             STATUS)
+                             TRIALS, STATUS)
 """Every topic of the system (the access-control list is generated from this)."""
 
 

@@ -200,7 +200,10 @@ def test_the_acl_comes_from_the_topic_table():
     for t in topics.TOPICS:  # every topic is somebody's, and only theirs
         if not t.per_service and t.reply is None:
             assert putters[t.name] == sorted(t.publishers), t.name
-    assert [u for u in access.USERS if "declare_queryable" in g[u]] == ["planner"]
+    assert [u for u in access.USERS if "declare_queryable" in g[u]] == ["planner", "tasker"]  # plans; the trial backlog
+    assert g["planner"]["declare_queryable"] == [topics.PLAN.key("c1")]
+    assert g["tasker"]["declare_queryable"] == [topics.TRIALS.key("c1")]
+    assert [u for u in access.USERS if topics.TRIALS.key("c1") in g[u].get("query", [])] == ["panel", topics.CLI]
     for s in topics.SERVICES:
         assert g[s]["liveliness_token"] == [topics.alive_key("c1", s)]
         assert topics.STATUS.key("c1", s) in g[s]["put"] and topics.STATUS.key("c1", "panel") not in g["tasker"]["put"]

@@ -381,3 +381,23 @@ def test_the_start_up_output_never_holds_the_whole_token(tmp_path, cell, capsys,
         assert client.post("/api/control", json={"action": "pause"}, headers={"Authorization": f"Bearer {token}"}).status_code == 200
     finally:
         bus.close()
+
+
+def test_the_tasker_backlog_brings_the_records_a_panel_missed_and_only_those(tmp_path, cell):
+    """A panel down when a trial ended never heard its record on ``trial`` (put once); the
+    tasker's ``tasker/trials`` reply brings it: unannounced to this panel and past the rate, it
+    is vouched for, and it still passes every other check. The ones already held are left alone
+    (not counted as duplicates)."""
+    now = [100.0]
+    settings = Settings(cell=cell, panel=PanelSettings(trials_burst=2, trials_rate_hz=0.01))
+    store = PanelStore(settings, HealthStub(), ledger=TrialLedger(tmp_path / "t.sqlite3"),
+                       intake=TrialIntake(settings.panel, cell, clock=lambda: now[0]))
+    store.on_tasker(announce(cell, "trial-m1abc-1"))
+    assert store.on_trial(record(cell, 1)) is None
+    assert store.on_trial(record(cell, 2)) == "unannounced"  # ended while this panel was away
+    backlog = [record(cell, n) for n in range(1, 6)] + [record(cell, 6, plans_reached=3)]  # the last is no tasker's
+    assert store.catch_up(backlog) == 4  # 2-5: past the announcement and a burst of 2
+    t = store.trials()
+    assert [x.trial_id for x in t.trials] == [f"trial-m1abc-{n}" for n in range(1, 6)]
+    assert t.refused == {"unannounced": 1, "invalid": 1}
+    assert store.catch_up(backlog) == 0 and store.trials().refused == {"unannounced": 1, "invalid": 2}

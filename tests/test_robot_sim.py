@@ -326,3 +326,18 @@ def test_a_block_size_must_be_positive_and_belong_to_a_block():
                   object_pose=(0.5, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0), object_size=(0.04, 0.0, 0.04))
     with pytest.raises(ValueError, match="without object_pose"):
         TruthHand(side="right", label="waiting", holding=False, hand_position=(0.5, 0.0, 0.3), object_size=(0.04, 0.04, 0.04))
+
+
+def test_a_new_robot_says_it_started_fresh_until_its_first_command():
+    """A robot_sim the launcher restarted knows nothing of its predecessor's trajectory or grasp:
+    it says so, rather than look like a healthy idle arm, until a command is accepted."""
+    from handover.services.robot_sim.core import START_NOTICE
+
+    sim = RobotSim()
+    assert sim.state(0).error == START_NOTICE and "started fresh" in START_NOTICE
+    refused = RobotCommand(stamp_ns=0, command_id="bad", kind="trajectory",
+                           trajectory=Trajectory(trajectory_id="far", times=np.array([0.0, 0.01]),
+                                                 positions=np.stack([Q_HOME, Q_HOME + 1.0]), velocities=np.zeros((2, 7))))
+    assert not sim.command(refused).accepted and sim.state(0).error == START_NOTICE  # a refusal is no fresh start's end
+    assert sim.command(cmd("gripper", gripper_width=0.04)).accepted
+    assert sim.state(0).error == ""

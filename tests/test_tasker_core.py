@@ -679,3 +679,18 @@ def test_the_final_approach_is_re_aimed_at_a_hand_that_moved_a_little(planner):
     np.testing.assert_allclose(np.asarray(g.approach.positions[0]), np.asarray(g.planned_approach.positions[0]), atol=1e-9)
     assert w.run(15.0, until=lambda w: w.records)
     assert w.sim.counts["refused"] == 0 and w.records[0].outcome == "success"
+
+
+def test_a_block_lost_with_the_robot_ends_the_trial_as_a_drop_and_the_next_block_is_planned_for(planner):
+    """robot_sim killed while carrying the block (tests/test_faults.py): the restarted robot holds
+    nothing. The trial ends as object_drop, and the grasp it was taken with ends with it: kept,
+    it stayed "reached" and Follow plan was done at once every tick, with nothing sent."""
+    w = World(planner, [Hand()])
+    assert w.run(15.0, until=lambda w: w.operator == "go to drop" and w.sim.holding)
+    w.sim = RobotSim()  # the restarted robot: at home, gripper open, holding nothing
+    asked = len(w.requests)
+    assert w.run(3.0, until=lambda w: w.records)
+    assert w.records[0].outcome == "object_drop" and w.ex.goal is None
+    assert w.run(20.0, until=lambda w: len(w.records) > 1), w.ops()[-8:]
+    assert [r.kind for r in w.requests[asked:]][:1] == ["grasp"]  # a new plan for the block still held out
+    assert w.records[1].outcome == "success"

@@ -1,11 +1,12 @@
 """Which trial records the panel takes: only the tasker's, checked, and at a tasker's pace.
 
-Why. Any peer on the bus can publish on ``trial``: 1,100 forged records once replaced every
-real one in Table I (the panel evicted the oldest past ``panel.trials_kept``). The bus cannot
-say who sent a sample yet, so the panel does what it can on its own side:
+Why. On an open bus any peer can publish on ``trial``: 1,100 forged records once replaced every
+real one in Table I (the panel evicted the oldest past ``panel.trials_kept``). The bus's access
+control now stops that where it is on; on its own side, whatever the bus, the panel checks:
 
-- records come only from the tasker's topic (``handover/<cell>/trial``, the one subscription the
-  shell makes for them; no HTTP route adds one), and each must be the tasker's work:
+- records come only from the tasker (its ``handover/<cell>/trial`` topic, the one subscription
+  the shell makes for them, and its ``tasker/trials`` backlog; no HTTP route adds one), and each
+  must be the tasker's work:
   :func:`problem` checks the cell, the id's form (``trial-<run_id>-<n>`` or ``trial-<n>``, as
   ``services/tasker/core.py`` makes it), the counts against each other and against the rates,
   the times against each other, and bounds on every free-form field;
@@ -16,11 +17,17 @@ say who sent a sample yet, so the panel does what it can on its own side:
   refuses new records instead of evicting old ones, so a flood can never displace a real one;
 - the first record of an id wins (``ledger.py``).
 
+A panel that was down when a trial ended never heard its record (the tasker puts each once), so
+the shell also asks the tasker's ``tasker/trials`` queryable for its latest records, at start and
+every ``panel.catch_up_s``: those are *vouched* for (the ACL lets only the tasker's user serve
+it), so they skip the announcement and the rate, and pass every other check.
+
 Every refusal is counted by reason (:data:`REASONS`, in ``/api/trials`` and the heartbeat) and
 the first of each reason is logged with what was wrong: nothing is refused silently.
 
-**What stays open until the bus authenticates** (Zenoh access control, planned): a peer that
-imitates the tasker (publishes a TaskerState naming an id, then a well-formed record of it, at
+**What these checks still allow on a bus without access control** (``handover up`` and compose
+close it: only the tasker's user may put on ``trial`` or serve ``tasker/trials``,
+handover.shared.access): a peer that imitates the tasker (publishes a TaskerState naming an id, then a well-formed record of it, at
 the tasker's pace) is still believed; it can add plausible false trials up to the rate and the
 total cap, and fill the ledger so that real trials are refused (counted as ``full``); a storm of
 forged TaskerStates can push the running trial out of the announced ids the store keeps, so
@@ -118,17 +125,20 @@ class TrialIntake:
         self.first: dict[str, str] = {}
         """The first refusal of each reason, with what was wrong (the log says it once too)."""
 
-    def admit(self, t: TrialRecord, announced: bool, known: TrialRecord | None, stored: int) -> tuple[str, str] | None:
+    def admit(self, t: TrialRecord, announced: bool, known: TrialRecord | None, stored: int,
+              vouched: bool = False) -> tuple[str, str] | None:
         """None when ``t`` may be stored, else ``(reason, what)``. ``known``: the record held for
-        its id; ``stored``: how many are held. The rate is spent only on records that pass the rest."""
+        its id; ``stored``: how many are held. The rate is spent only on records that pass the rest.
+        ``vouched``: the tasker's own reply on ``tasker/trials`` (only the tasker's user may serve
+        it): neither the announcement nor the rate applies, the rest does."""
         why = problem(t, self.cell)
         if why is None and known is not None:
             why = ("duplicate", "the same record again") if known == t else ("conflict", "a different record of a stored id (the first wins)")
-        if why is None and not announced:
+        if why is None and not announced and not vouched:
             why = "unannounced", "no TaskerState named this trial while it ran"
         if why is None and stored >= self.cfg.trials_kept:
             why = "full", f"{stored} trials held (panel.trials_kept); new ones are refused, old ones kept"
-        if why is None and not self.bucket.take():
+        if why is None and not vouched and not self.bucket.take():
             why = "rate", f"more than {self.cfg.trials_burst} at once or {self.cfg.trials_rate_hz:g}/s on average"
         return why
 

@@ -30,7 +30,9 @@ printed and logged (``auth.announce``): the whole token never appears in start-u
 Trials. The shell opens the SQLite ledger (``ledger.open_ledger``; in memory, said in the
 heartbeat, when the file cannot be used) and hands it to the store, which loads it: a restarted
 panel shows the same Table I. Records are taken only from the tasker's ``trial`` topic, through
-the store's intake (``intake.py``: validation, announcement, rate and total caps, counted).
+the store's intake (``intake.py``: validation, announcement, rate and total caps, counted), and
+from the tasker's ``tasker/trials`` backlog, asked at start and every ``panel.catch_up_s``: a
+record put while this panel was down reaches it there.
 """
 
 from __future__ import annotations
@@ -46,7 +48,10 @@ from handover.services.panel.ledger import open_ledger, runs_dir
 from handover.services.panel.outbox import BusOutbox
 from handover.services.panel.store import PanelStore
 from handover.shared import topics
+from handover.shared.bus import BusError
+from handover.shared.codec import DecodeError
 from handover.shared.health import HealthMonitor
+from handover.shared.messages import TrialsQuery
 from handover.shared.runtime import ServiceContext, service_main
 from handover.shared.telemetry import open_telemetry
 
@@ -120,9 +125,34 @@ def setup(ctx: ServiceContext):
         "telemetry": ctx.settings.telemetry.sink,
     }
 
+    def catch_up() -> None:
+        """The tasker's latest records, for the ones this panel missed (down when they were put)."""
+        try:
+            reply = ctx.bus.query(topics.TRIALS, TrialsQuery(stamp_ns=ctx.clock.now_ns(), cell=ctx.settings.cell), timeout=2.0)
+        except BusError as exc:  # no tasker yet, or it is restarting: the next round asks again
+            log.debug("no trial backlog: %s", exc)
+            return
+        except DecodeError as exc:  # a reply that is no TrialBacklog: counted, and asked again later
+            ctx.bus.counters.error("TrialBacklog", f"{exc}", decode_error=True)
+            return
+        except Exception as exc:  # the session closing under a query at shutdown, say
+            if not ctx.stop.is_set():
+                ctx.bus.counters.error("trial backlog", f"{type(exc).__name__}: {exc}", decode_error=False)
+            return
+        added = store.catch_up(reply.records)
+        if added:
+            log.info("took %d trial record(s) this panel had missed, from the tasker's backlog", added)
+
+    def catching_up() -> None:
+        catch_up()
+        while not ctx.stop.wait(cfg.catch_up_s):
+            catch_up()
+
     def loop() -> None:
         web.start()
         log.info("panel on http://%s:%d/ (cell %s)", cfg.host, cfg.port, ctx.settings.cell)
+        if cfg.catch_up_s > 0:  # on its own thread: a query may wait, the stop may not
+            threading.Thread(target=catching_up, name="panel-catch-up", daemon=True).start()
         ctx.stop.wait()
         shutdown.set()
         server.should_exit = True

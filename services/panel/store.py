@@ -186,8 +186,19 @@ class PanelStore:
 
     def on_trial(self, t: TrialRecord) -> str | None:
         """Take a finished trial from the tasker's topic; None when stored, else the counted reason."""
+        return self._take(t, vouched=False)
+
+    def catch_up(self, records: list[TrialRecord]) -> int:
+        """Take the tasker's latest records from its ``tasker/trials`` reply (see intake.py): the
+        ones not held yet, vouched for; returns how many were newly stored."""
         with self._lock:
-            why = self.intake.admit(t, t.trial_id in self._trial_first, self._trials.get(t.trial_id), len(self._trials))
+            new = [t for t in records if t.trial_id not in self._trials]
+        return sum(self._take(t, vouched=True) is None for t in new)
+
+    def _take(self, t: TrialRecord, vouched: bool) -> str | None:
+        with self._lock:
+            why = self.intake.admit(t, t.trial_id in self._trial_first, self._trials.get(t.trial_id), len(self._trials),
+                                    vouched=vouched)
             if why is None:
                 try:
                     added = self.ledger.add(t, time.time_ns())

@@ -69,6 +69,14 @@ def _extent(R: np.ndarray, size: np.ndarray) -> np.ndarray:
     return np.abs(R) @ size
 
 
+START_NOTICE = ("started fresh: at rest where it starts, gripper open, holding nothing; no trajectory, grasp or e-stop "
+                "of an earlier robot process survives")
+"""What a new robot says in ``RobotState.error`` until it accepts its first command. The launcher
+restarts a robot_sim that died, and the process that comes back knows nothing of what its
+predecessor was doing (a trajectory half done, a block in the gripper): without a word, the arm's
+jump back to its start and the block gone read as a healthy idle arm (issue 13, tests/test_faults.py)."""
+
+
 class RobotSim:
     """A simulated Panda with its gripper (see the module docstring)."""
 
@@ -95,6 +103,8 @@ class RobotSim:
         self.last_command_id = ""
         self.rejected_command_id = ""
         self.rejected_reason = ""
+        self.notice = START_NOTICE
+        """Said in RobotState.error until the first accepted command (see START_NOTICE)."""
         self._truth: Truth | None = None
         self._truth_t = -math.inf
         self._executive_t: float | None = None
@@ -122,6 +132,7 @@ class RobotSim:
             return Ack(False, reason)
         self.counts["accepted"] += 1
         self.last_command_id = cmd.command_id
+        self.notice = ""
         if cmd.kind == "stop":
             self.counts["stops"] += 1
             if cmd.reset:
@@ -308,7 +319,7 @@ class RobotSim:
             gripper_moving=self.gripper_moving, gripper_holding=self.holding, mode=self.mode,
             trajectory_id=self._traj_id, trajectory_progress=float(np.clip(self._progress, 0.0, 1.0)),
             last_command_id=self.last_command_id, rejected_command_id=self.rejected_command_id,
-            rejected_reason=self.rejected_reason,
+            rejected_reason=self.rejected_reason, error=self.notice,
             object_position=None if self.object_position is None else tuple(float(v) for v in self.object_position),
             object_attached=self._attached is not None,
         )

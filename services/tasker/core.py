@@ -440,6 +440,11 @@ class Executive:
             self.memory["has_obj"] = False  # the block left the gripper before the drop
             if self.trial is not None:
                 self.finish("object_drop")
+            # and the grasp it was taken with is over: kept, it stays "reached" (Follow plan is done
+            # at once, every tick) and the next block is never planned for (tests/test_faults.py:
+            # a robot_sim killed while carrying the block came back to an executive that sent it nothing)
+            self.discard_goal("the block left the gripper")
+            self.discard_goals("the block left the gripper")
 
     def _motion_stopped_short(self) -> bool:
         r, m = self.robot, self.motion

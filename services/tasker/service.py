@@ -16,6 +16,10 @@ Plans never block the tick: a PlanRequest goes to one worker thread, which queri
 queryable and puts the reply (or the query's error) on a queue the next tick drains. The core
 keeps at most one request outstanding and gives up on one that is not answered in time.
 
+Records: each finished trial's record is put once on ``trial``; the last TRIAL_BACKLOG_MAX, as
+published, also answer the ``tasker/trials`` queryable, from which a panel that was down when
+one was put catches up (services/panel).
+
 Status detail: the operator, the trial, tick count, tick jitter p50 / p99 / max (ms, lateness
 of each tick against its slot over the last ``JITTER_WINDOW`` ticks), tick compute time p99,
 trials finished and the core's counters.
@@ -39,7 +43,9 @@ from handover.shared.messages import (
     Control,
     PlanRequest,
     RobotCommand,
+    TRIAL_BACKLOG_MAX,
     TaskerState,
+    TrialBacklog,
     TrialRecord,
 )
 from handover.shared.runtime import ServiceContext, percentiles_ms, service_main
@@ -159,6 +165,10 @@ def setup(ctx: ServiceContext):
 
     ctx.detail_fn = detail
     period = 1.0 / cfg.tick_hz
+    # the records as published, for a panel that was down when one was put on ``trial`` (put once)
+    backlog: deque[TrialRecord] = deque(maxlen=TRIAL_BACKLOG_MAX)
+    ctx.bus.queryable(topics.TRIALS, lambda q: TrialBacklog(stamp_ns=ctx.clock.now_ns(), cell=ctx.settings.cell,
+                                                            records=list(backlog)))
 
     def send(msgs) -> None:
         for m in msgs:
@@ -172,6 +182,7 @@ def setup(ctx: ServiceContext):
                 ctx.bus.publish(topics.TASKER_STATE, m)
             elif isinstance(m, TrialRecord):
                 log.info("trial %s ended: %s (%.1f s)", m.trial_id, m.outcome, m.trial_duration_s or 0.0)
+                backlog.append(m)
                 ctx.bus.publish(topics.TRIAL, m)
 
     def loop() -> None:
