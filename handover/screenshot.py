@@ -1,10 +1,11 @@
-"""``make screenshot``: the README's picture of the panel (docs/panel.png) taken from a real
-``handover demo --closed-loop``, not from a recording or a mocked page.
+"""``make pictures``: the README's pictures of the panel (docs/panel.png, docs/panel-390.png)
+taken from a real ``handover demo --closed-loop``, not from a recording or a mocked page.
 
 It runs the demo as ``make demo`` does (a child process, its output passed through to stderr),
 reads the panel's URL and token from the line the demo prints, opens the page in Debian's
 Chromium through Playwright (headless; it downloads no browser), waits until the first person's
-trial is in Table I and the next person's handover is under way, and saves the page. Then it
+trial is in Table I and the next person's handover is under way, and saves the page, at 1280 px
+and at 390 px wide (``<out>-390.png``: the panel laid out for a phone). Then it
 lets the demo end by itself (SIGINT, as Ctrl-C, if it does not in time).
 ``python -m handover.screenshot [OUT]``."""
 
@@ -23,6 +24,8 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
         "--disable-component-update", "--disable-sync"]
 VIEWPORT = {"width": 1280, "height": 900}
+NARROW = {"width": 390, "height": 844}
+"""A phone held upright (390 px wide): the second picture, ``<out>-390.png``, of the same moment."""
 PANEL_LINE = re.compile(r"panel: (http://\S+/)#token=(\w+)")
 
 
@@ -35,6 +38,11 @@ def _until(page, expression: str, timeout_s: float) -> bool:
             return False
         time.sleep(0.1)
     return True
+
+
+def narrow_path(out: Path) -> Path:
+    """Where the 390 px picture of ``out`` goes: ``panel.png`` -> ``panel-390.png``."""
+    return out.with_name(f"{out.stem}-390{out.suffix}")
 
 
 def take(out: Path, start_timeout_s: float = 180.0, trial_timeout_s: float = 90.0, finish_timeout_s: float = 90.0) -> Path:
@@ -77,6 +85,9 @@ def take(out: Path, start_timeout_s: float = 180.0, trial_timeout_s: float = 90.
                 page.evaluate("document.querySelector('details').open = true")  # the finished trial's row
                 out.parent.mkdir(parents=True, exist_ok=True)
                 page.screenshot(path=str(out), full_page=True)
+                page.set_viewport_size(NARROW)  # the same page, the same moment, laid out for a phone
+                time.sleep(0.5)
+                page.screenshot(path=str(narrow_path(out)), full_page=True)
             finally:
                 browser.close()
         try:
@@ -91,7 +102,7 @@ def take(out: Path, start_timeout_s: float = 180.0, trial_timeout_s: float = 90.
         except subprocess.TimeoutExpired:
             os.killpg(demo.pid, signal.SIGKILL)
             demo.wait()
-    print(f"{out} ({out.stat().st_size // 1024} KB)")
+    print(f"{out} ({out.stat().st_size // 1024} KB), {narrow_path(out)} ({narrow_path(out).stat().st_size // 1024} KB)")
     return out
 
 

@@ -168,7 +168,7 @@ def setup(ctx: ServiceContext):
     # the records as published, for a panel that was down when one was put on ``trial`` (put once)
     backlog: deque[TrialRecord] = deque(maxlen=TRIAL_BACKLOG_MAX)
     ctx.bus.queryable(topics.TRIALS, lambda q: TrialBacklog(stamp_ns=ctx.clock.now_ns(), cell=ctx.settings.cell,
-                                                            records=list(backlog)))
+                                                            records=list(backlog.copy())))  # copy: atomic beside append
 
     def send(msgs) -> None:
         for m in msgs:
