@@ -42,6 +42,7 @@ which every user may read (ROS 2 tools join as ``cli``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import json
 import logging
@@ -187,9 +188,7 @@ def ensure_credentials(path: Path, users: tuple[str, ...] = USERS) -> dict[str, 
     """The credentials in ``path``, after generating a password for each of ``users`` it lacks
     (the file and its folder are created private: 600 and 700). Safe when several processes
     start at once: they take a lock, and the file is replaced whole."""
-    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    with open(path.with_name(path.name + ".lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with _locked(path):
         have = read_credentials(path) if path.exists() else {}
         missing = [u for u in users if u not in have]
         if missing:
@@ -197,6 +196,16 @@ def ensure_credentials(path: Path, users: tuple[str, ...] = USERS) -> dict[str, 
             _write_private(path, "".join(f"{u}:{p}\n" for u, p in have.items()))
             log.info("generated bus passwords for %s in %s", ", ".join(missing), path)
     return have
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    """Hold ``<path>.lock`` (its folder created private, 700) while ``path`` is read and written:
+    several processes starting at once generate a file once."""
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    with open(path.with_name(path.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
 
 
 def _write_private(path: Path, text: str, owner: tuple[int, int] | None = None) -> None:
@@ -280,9 +289,7 @@ def ensure_tls(files: TlsFiles, hosts: tuple[str, ...] = ROUTER_HOSTS) -> TlsFil
     CA, so sessions that trust ``ca.pem`` keep trusting the router. A file that exists but does not
     parse, or that others may read, is an AccessError naming it (nothing is overwritten then).
     Takes the same kind of lock as :func:`ensure_credentials`."""
-    files.ca.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-    with open(files.ca.with_name(files.ca.name + ".lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with _locked(files.ca):
         ca = _load_pair(files.ca, files.ca_key)
         if ca is None:
             ca = _new_ca()

@@ -18,17 +18,15 @@ import httpx
 import pytest
 
 from handover.launcher import Launcher
+from handover.screenshot import ARGS, CHROMIUM  # the browser the README's pictures are taken with
 from handover.shared.bus import wait_for
 from handover.shared.settings import LauncherSettings, Settings
 from handover.shared.topics import SERVICES
 from tests.conftest import free_port_block
 
-CHROMIUM = "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[1]
 FEED = ROOT / "data" / "hold-pinch-side.mcap"
 TOKEN = "browser-token"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]
 
 
 @pytest.fixture

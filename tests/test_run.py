@@ -15,7 +15,7 @@ import pytest
 
 from handover.run import run_feed
 from handover.shared.settings import Settings
-from tests.conftest import free_port
+from tests.conftest import free_port_block
 
 DROP_XY = (0.30, -0.42)
 """Where the planner's drop configuration puts the TCP (handover.services.planner.core.Q_DROP)."""
@@ -29,21 +29,8 @@ def feed():
 
 
 def _base_port() -> int:
-    while True:  # six consecutive free ports (the launcher's layout)
-        base = free_port()
-        if base + 6 < 65000 and all(_free(base + i) for i in range(6)):
-            return base
-
-
-def _free(port: int) -> bool:
-    import socket
-
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
+    """Six consecutive free ports: the launcher's layout (a router port per service)."""
+    return free_port_block(6)
 
 
 def test_a_recorded_handover_completes_and_its_trial_record_arrives(feed, cell):
