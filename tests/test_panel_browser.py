@@ -2,11 +2,11 @@
 ``tests/test_browser.py``: it fits a phone, its text meets WCAG AA contrast and every region
 that scrolls can take the keyboard's focus, and ``/docs`` renders the API with the network cut.
 
-axe-core is not installed here (and nothing can be downloaded), so the two checks axe reported
-are computed in the page: the contrast ratio of every text element (WCAG 2.x relative
-luminance, against the background it actually sits on, found by walking up the ancestors and
-blending their colours) and, for every element that scrolls (overflow auto or scroll and more
-content than box), whether it is focusable and named."""
+axe-core itself runs in ``tests/test_panel_axe.py``; the two checks it reported in issue 16 are
+also computed here in the page, independently of it: the contrast ratio of every text element
+(WCAG 2.x relative luminance, against the background it actually sits on, found by walking up
+the ancestors and blending their colours) and, for every element that scrolls (overflow auto or
+scroll and more content than box), whether it is focusable and named."""
 
 from __future__ import annotations
 

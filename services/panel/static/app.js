@@ -114,6 +114,9 @@ function renderTrials(t) {
     el("td", {}, r.method), el("td", {}, r.trials), el("td", {}, r.successes), el("td", {}, pct(r.planning_success_rate)),
     el("td", {}, pct(r.grasp_success_rate)), el("td", {}, fmt(r.action_execution_s)), el("td", {}, fmt(r.total_execution_s)),
     el("td", {}, fmt(r.trial_duration_s)), el("td", {}, r.hand_contacts))));
+  // no finished trial: a line saying so, not a table of headers over nothing
+  $("trials-none").hidden = t.trials.length > 0;
+  $("trials").parentElement.hidden = t.trials.length === 0;
   $("trials").tBodies[0].replaceChildren(...t.trials.slice().reverse().map((r) => el("tr", {},
     el("td", {}, r.trial_id), el("td", {}, r.method), el("td", {}, r.outcome), el("td", {}, pct(r.planning_success_rate)),
     el("td", {}, pct(r.grasp_success_rate)), el("td", {}, fmt(r.action_execution_s)), el("td", {}, fmt(r.total_execution_s)),

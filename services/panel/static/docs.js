@@ -12,7 +12,10 @@ function el(tag, attrs = {}, ...children) {
   for (const c of children) if (c != null) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
   return e;
 }
-const pretty = (x) => el("pre", { class: "json", tabindex: "0", role: "region", "aria-label": "example" }, JSON.stringify(x, null, 2));
+// An example scrolls in its own box: focusable, and named after what it shows, a name of its own
+// (a region's name tells it from the others).
+const example = (label, text) => el("pre", { class: "json", tabindex: "0", role: "region", "aria-label": label }, text);
+const pretty = (label, x) => example(label, JSON.stringify(x, null, 2));
 const refName = (ref) => ref.split("/").pop();
 
 // A schema in one line: a $ref names the schema (a link to it below), arrays say what they hold.
@@ -31,23 +34,26 @@ function operation(path, method, op) {
   if (op.description) body.append(el("p", {}, op.description));
   if (op.security) body.append(el("p", { class: "note" }, "needs: Authorization: Bearer <token>"));
   if (op.parameters && op.parameters.length) {
-    body.append(el("h4", {}, "parameters"), el("ul", {}, ...op.parameters.map((p) =>
+    body.append(el("h3", {}, "parameters"), el("ul", {}, ...op.parameters.map((p) =>
       el("li", {}, el("code", {}, p.name), ` (${p.in}${p.required ? ", required" : ""}) `, schemaLabel(p.schema),
         p.description ? ` — ${p.description}` : ""))));
   }
   const req = op.requestBody && op.requestBody.content;
   if (req) {
     for (const [type, media] of Object.entries(req)) {
-      body.append(el("h4", {}, `request body (${type}): `, schemaLabel(media.schema)));
-      for (const [name, ex] of Object.entries(media.examples || {})) body.append(el("p", {}, `example: ${ex.summary || name}`), pretty(ex.value));
+      body.append(el("h3", {}, `request body (${type}): `, schemaLabel(media.schema)));
+      for (const [name, ex] of Object.entries(media.examples || {})) {
+        body.append(el("p", {}, `example: ${ex.summary || name}`), pretty(`${method.toUpperCase()} ${path} request example: ${ex.summary || name}`, ex.value));
+      }
     }
   }
-  body.append(el("h4", {}, "responses"));
+  body.append(el("h3", {}, "responses"));
   for (const [code, r] of Object.entries(op.responses || {})) {
     const item = el("div", { class: "response" }, el("strong", {}, code), ` ${r.description || ""}`);
     for (const [type, media] of Object.entries(r.content || {})) {
       item.append(el("div", {}, `${type}: `, schemaLabel(media.schema)));
-      if (media.example !== undefined) item.append(typeof media.example === "string" ? el("pre", { class: "json", tabindex: "0", role: "region", "aria-label": "example" }, media.example) : pretty(media.example));
+      const label = `${method.toUpperCase()} ${path} ${code} ${type} example`;
+      if (media.example !== undefined) item.append(typeof media.example === "string" ? example(label, media.example) : pretty(label, media.example));
     }
     body.append(item);
   }
