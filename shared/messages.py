@@ -459,7 +459,11 @@ class Control(Message):
         return self
 
 
-TrialOutcome = Literal["success", "hand_contact", "object_drop", "timeout", "aborted"]
+TrialOutcome = Literal["success", "hand_contact", "object_drop", "timeout", "aborted", "interrupted"]
+"""How a trial ended. ``aborted``: the person left, or a stop / estop control; ``interrupted``:
+the tasker itself stopped mid-trial (killed, crashed), and its successor published the record
+from the journal the dead one kept (services/tasker/journal.py): a fault of the system, not a
+choice of the person or the operator, so it is counted apart from ``aborted``."""
 
 
 class TrialRecord(Message):

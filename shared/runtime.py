@@ -140,6 +140,36 @@ class CommandInbox:
                 return
 
 
+class PeerGone:
+    """Watches one service's liveliness token (``alive/<service>``) and counts its deletions,
+    for the robot backends' fast stop when the executive dies (robot_sim and franka share it).
+
+    A deleted token means the peer's session ended (crash, SIGKILL, clean stop) or this process
+    lost its way to it: either way nobody there supervises the arm. Zenoh calls back on its own
+    thread, so the callback only counts; the control loop asks :meth:`take` each step."""
+
+    def __init__(self, ctx: ServiceContext, service: str):
+        self.service = service
+        self._lock = threading.Lock()
+        self._gone = 0
+        self.deletions = 0
+        """Deletions heard so far (the heartbeat's figure)."""
+        ctx.bus.watch_alive(self._on_token)
+
+    def _on_token(self, name: str, alive: bool) -> None:
+        if name != self.service or alive:
+            return
+        with self._lock:
+            self._gone += 1
+            self.deletions += 1
+
+    def take(self) -> bool:
+        """Whether the token was deleted since the last call."""
+        with self._lock:
+            gone, self._gone = self._gone > 0, 0
+            return gone
+
+
 def stop_on_signals(stop: threading.Event | None = None) -> threading.Event:
     """An event that is set soon after SIGINT or SIGTERM.
 

@@ -228,6 +228,12 @@ class TaskerSettings(Section):
     tick_hz: float = Field(default=10.0, gt=0, le=100, description="executive rate (the paper's 10 Hz)")
     method: Method = Field(default="ours", description="grasp method at start (a set_method control changes it)")
     scenario: str = Field(default="", description="label written into every TrialRecord (e.g. the feed's name)")
+    journal_file: Path | None = Field(
+        default=None,
+        description="where the tasker journals the trial under way, so a tasker that dies mid-trial still gets its record (the "
+        "next one publishes it as 'interrupted'); default <cache_dir>/runs/tasker-<cell>.trial.json; a file that cannot be "
+        "written leaves the journal off, said in the heartbeat",
+    )
     autostart: bool = Field(default=True, description="run from launch; false: wait for a start control")
     stable_ticks: int = Field(default=5, ge=1, le=100, description="ticks a hand must be observed to be stable")
     stable_motion_m: float = Field(default=0.02, gt=0, le=0.5, description="lambda: largest hand motion per tick that is still stable")
@@ -332,7 +338,9 @@ class RobotSimSettings(Section):
         default=1.0, ge=0, le=10,
         description="a running trajectory is stopped (smoothly) when the executive has said nothing for this long, once it has "
         "spoken at all: the arm never moves on with no executive to watch the person (0: no watchdog). 0.5 s stopped healthy "
-        "trials: the distributed bench trial on two cores timed out in 2 of 5 runs at 0.5 s, in 0 of 5 at 1.0 s",
+        "trials: the distributed bench trial on two cores timed out in 2 of 5 runs at 0.5 s, in 0 of 5 at 1.0 s. A dead "
+        "executive is not waited for: its liveliness token's deletion stops the trajectory at the next step; this is the "
+        "net for one that hangs with its session up",
     )
 
 

@@ -11,14 +11,15 @@ every record the tasker published reached the run and the watcher, and no trial 
 - classifier, camera_replay: the arm is left without fresh perception, so within 0.5 s of the
   kill the robot stops or the executive waits for the person / backs off (its perception timeout
   is 0.3 s). A restarted replay plays the feed again from its first frame (checked), to its end.
-- tasker: no one supervises the arm. robot_sim's watchdog stops a trajectory once tasker/state
-  has been silent for ``robot_sim.watchdog_s``, 1.0 s by design (commit 5b83ff5: at 0.5 s it
-  stopped healthy trajectories on a loaded two-core machine), so the bound here is that plus
-  WATCHDOG_MARGIN_S, not 0.5 s: within it the arm is at rest, stopped by the watchdog unless its
-  trajectory (0.4-1.2 s on this feed) ended first, and it moves again only on the restarted
-  tasker's command. The restarted tasker's trial ids are new (its run id). The trial the killed
-  tasker was running gets no record: its bookkeeping died with the process (printed, not
-  asserted: nothing in the system could write it today).
+- tasker: no one supervises the arm. Its liveliness token goes with its session, and robot_sim
+  stops a running trajectory at its next control step (``RobotSim.executive_gone``), so within
+  0.5 s of the kill the arm stops or is at rest (its trajectory, 0.4-1.2 s on this feed, may have
+  ended first), with that reason, and it moves again only on the restarted tasker's command.
+  (robot_sim's watchdog, 1.0 s by design, commit 5b83ff5, stays the net for a hung tasker.) The
+  restarted tasker's trial ids are new (its run id), and it publishes the killed one's trial from
+  the journal that one kept (services/tasker/journal.py) as ``interrupted``: that record reaches
+  the run, the watcher and a panel started beside the run (its SQLite ledger), and the journal is
+  gone once the run has ended.
 - planner: the plan being followed is already on the robot: the executive goes on supervising it
   (tasker/state never pauses, no wait, no back-off, the trajectory runs to its end), and a trial
   succeeds on a plan computed after the kill (only the restarted planner can have made it).
@@ -60,9 +61,6 @@ from tests.test_run import _base_port, _join
 
 PERCEPTION_S = 0.5
 """The reaction bound where the service's death leaves the arm without fresh perception or supervision."""
-WATCHDOG_MARGIN_S = 0.5
-"""Over robot_sim.watchdog_s in the tasker's case: the last state before the kill is up to a tick
-(0.1 s) old, plus robot_sim's loop and the watcher's delivery on a loaded machine."""
 FEED_S = 12.0
 WAITING = ("wait for human", "avoid human")
 
@@ -147,12 +145,13 @@ def _run(cell, tmp_path, case: str, check, duration: float = FEED_S):
     path = cached_feed("present-on-open-palm", 0, duration=duration)
     base = _base_port()
     settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10},
+                        tasker={"journal_file": tmp_path / "tasker.trial.json"},
                         panel={"port": free_port(), "token": "fault-test-token-0123456789abcdef",
                                "trials_db": tmp_path / "trials.sqlite3"})
     out: dict = {}
     stop_panel = threading.Event()
     panel_runner = None
-    if service == "panel":  # a headless run has no panel: one beside it, on the run's router
+    if service in ("panel", "tasker"):  # a headless run has no panel: one beside it, on the run's router
         panel = Launcher(settings, ("panel",), env=section_env({"panel": settings.panel}, settings.log_level))
         panel_runner = supervise(panel, stop_panel)
     stop_run = threading.Event()  # set on the way out: a failed case does not leave its run going
@@ -187,16 +186,16 @@ def _run(cell, tmp_path, case: str, check, duration: float = FEED_S):
     return records, w, t_kill, t_restart, panel_trials
 
 
-def _no_record_lost(records, w: Watch, lost_with_the_tasker: str = "") -> None:
+def _no_record_lost(records, w: Watch) -> None:
     """Every record the tasker published reached the run, once each, and the watcher heard the
-    same; every trial announced on tasker/state has its record, except one still under way when
-    the run ended and (the tasker's case) the one whose tasker was killed."""
+    same; every trial announced on tasker/state has its record (the tasker's case: the killed
+    tasker's too), except one still under way when the run ended."""
     ids = [r["trial_id"] for r in records]
     assert ids, "no trial record at all"
     assert len(set(ids)) == len(ids), f"a trial id repeats: {ids}"
     assert ids == [r["trial_id"] for _, r in w.trials], (ids, [r["trial_id"] for _, r in w.trials])
     announced = list(dict.fromkeys(tr for _, _, tr in w.ops if tr))
-    missing = [tr for tr in announced if tr not in ids and tr != lost_with_the_tasker]
+    missing = [tr for tr in announced if tr not in ids]
     still_on = announced[-1:] if w.ops[-1][2] == announced[-1] else []
     assert set(missing) <= set(still_on), f"announced trials without a record: {missing} (all: {announced})"
 
@@ -258,22 +257,20 @@ def case_camera_replay(cell, tmp_path):
 
 
 def case_tasker(cell, tmp_path):
-    """The arm at rest within robot_sim.watchdog_s (1.0 s by design, commit 5b83ff5: at 0.5 s the
-    watchdog stopped healthy trajectories on a loaded two-core machine) + WATCHDOG_MARGIN_S, not
-    0.5 s: stopped by the watchdog, or its trajectory over first (0.4-1.2 s long on this feed)."""
-    watchdog = Settings().robot_sim.watchdog_s
-    records, w, t_kill, _, _ = _run(cell, tmp_path, "tasker", lambda w, t: time.sleep(watchdog + 1.0))
+    """The arm stops (or is at rest) within PERCEPTION_S of the kill, for the tasker's session is
+    gone; the killed trial's record, ``interrupted``, reaches the run, the watcher and the panel."""
+    records, w, t_kill, _, shown = _run(cell, tmp_path, "tasker", lambda w, t: time.sleep(2.0))
     killed_trial = next(tr for t, _, tr in reversed(w.ops) if t < t_kill and tr)
     rest = _first(w.robot, t_kill, lambda s: s.mode != "executing")
-    assert rest is not None and rest - t_kill <= watchdog + WATCHDOG_MARGIN_S, \
-        f"the arm still moved {watchdog + WATCHDOG_MARGIN_S:.1f} s after the tasker's death"
+    assert rest is not None, "the arm never stopped after the tasker's death"
     at_rest = next(s for t, s in w.robot if t == rest)
-    by_watchdog = at_rest.mode == "stopping" or at_rest.trajectory_progress < 1.0
-    print(f"arm at rest {rest - t_kill:.3f} s after the kill ("
-          f"{'stopped by the watchdog: ' + at_rest.rejected_reason if by_watchdog else 'its trajectory ended before the watchdog'}"
-          f"; watchdog {watchdog} s); the killed trial {killed_trial} has no record")
-    if by_watchdog:
-        assert at_rest.rejected_reason.startswith("watchdog"), at_rest.rejected_reason
+    stopped = at_rest.mode == "stopping" or at_rest.trajectory_progress < 1.0
+    print(f"arm {'stopping' if stopped else 'at rest'} {rest - t_kill:.3f} s after the kill ("
+          f"{'stopped: ' + at_rest.rejected_reason if stopped else 'its trajectory ended before'}; "
+          f"robot_sim's watchdog {Settings().robot_sim.watchdog_s} s)")
+    assert rest - t_kill <= PERCEPTION_S, f"the arm still moved {rest - t_kill:.2f} s after the tasker's death"
+    if stopped:
+        assert at_rest.rejected_reason.startswith("executive gone"), at_rest.rejected_reason
     new_tasker = _first(w.ops, t_kill + 0.2, lambda o, tr: True)
     moved = _first(w.robot, rest, lambda s: s.mode == "executing")
     assert new_tasker is not None and moved is not None and moved > new_tasker, \
@@ -281,9 +278,15 @@ def case_tasker(cell, tmp_path):
     old_run = killed_trial.rsplit("-", 1)[0]
     new_ids = [tr for t, _, tr in w.ops if t > t_kill + 0.2 and tr]
     assert new_ids and not any(tr.startswith(old_run + "-") for tr in new_ids), (killed_trial, sorted(set(new_ids)))
-    assert killed_trial not in [r["trial_id"] for r in records]
+    cut = {r["trial_id"]: (at, r) for at, r in w.trials}.get(killed_trial)
+    shown_cut = {r["trial_id"]: r["outcome"] for r in shown["trials"]}.get(killed_trial)
+    print(f"the killed trial {killed_trial}: " + (f"{cut[1]['outcome']}, published {cut[0] - t_kill:.2f} s after the "
+          f"kill, {cut[1]['trial_duration_s']:.1f} s long; the panel shows it as {shown_cut}" if cut else "no record"))
+    assert cut is not None and cut[1]["outcome"] == "interrupted", f"no record of the killed trial {killed_trial}"
+    assert shown_cut == "interrupted" and shown["persisted"], f"the panel has {killed_trial} as {shown_cut}"
+    assert not (tmp_path / "tasker.trial.json").exists(), "the tasker's journal outlived the run"
     _succeeds_after(records, w, t_kill + 0.2, started_after=True)  # a trial of the restarted tasker
-    _no_record_lost(records, w, lost_with_the_tasker=killed_trial)
+    _no_record_lost(records, w)  # the killed trial's included
 
 
 def case_planner(cell, tmp_path):
@@ -401,6 +404,6 @@ CASES = {
 ])
 def test_a_service_killed_mid_trial(case, cell, tmp_path):
     """SIGKILL the case's service mid-trial: the arm's reaction (0.5 s where it is left without
-    fresh perception or supervision; for the tasker robot_sim's 1.0 s watchdog + 0.5 s, see
-    case_tasker), the launcher's restart, a trial that succeeds after it, no record lost."""
+    fresh perception or supervision), the launcher's restart, a trial that succeeds after it, no
+    record lost (the tasker's: its running trial's too, as ``interrupted``)."""
     CASES[case](cell, tmp_path)

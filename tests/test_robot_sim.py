@@ -144,6 +144,62 @@ def test_the_watchdog_stops_a_trajectory_when_the_executive_goes_silent():
     assert np.allclose(sim.q, goal) and sim.counts["watchdog_stops"] == 0
 
 
+def test_a_dead_executive_stops_the_trajectory_at_once_not_after_the_watchdog():
+    """Its liveliness token deleted (killed, crashed, stopped): the same smooth stop as the
+    watchdog's, at the next step, not watchdog_s later; a robot never told of an executive, or
+    at rest, is left alone."""
+    start, goal = Q_HOME.copy(), Q_HOME.copy()
+    start[0], goal[0] = -2.5, 2.5
+    traj = parameterize(np.array([start, goal]), trajectory_id="long")
+    sim = RobotSim(RobotSimSettings(watchdog_s=1.0), q0=start)
+    sim.executive_alive()
+    assert not sim.executive_gone() and sim.counts["executive_gone_stops"] == 0  # at rest: nothing to stop
+    assert sim.command(cmd(trajectory=traj)).accepted
+    run(sim, 0.3)
+    sim.executive_alive()
+    moving = float(np.abs(sim.dq).max())
+    assert moving > 0.1 and sim.mode == "executing"
+    assert sim.executive_gone()
+    assert sim.mode == "stopping" and sim.counts["executive_gone_stops"] == 1 and sim.counts["watchdog_stops"] == 0
+    st = sim.state(0)
+    assert st.rejected_reason.startswith("executive gone: its session ended") and st.rejected_command_id == sim.last_command_id
+    _, dqs = run(sim, 1.0)
+    stopped = int(np.argmax(np.abs(dqs).max(axis=1) == 0.0))
+    assert sim.mode == "idle" and 0 < stopped / RATE < 0.5  # at rest well before the watchdog's 1.0 s would even fire
+    acc = np.abs(np.diff(dqs, axis=0)) * RATE  # from the moving arm's velocity on
+    assert np.all(acc <= A_MAX * (1 + SLACK) + 1e-6)  # the watchdog's smooth stop, not a jerk
+    assert not np.allclose(sim.q, goal) and sim.counts["watchdog_stops"] == 0
+    assert not sim.executive_gone() and sim.counts["executive_gone_stops"] == 1  # already stopped: once
+    # never heard from an executive (a tool driving the arm): a token going is none of its business
+    sim = RobotSim(RobotSimSettings(watchdog_s=1.0), q0=start)
+    assert sim.command(cmd(trajectory=traj)).accepted
+    run(sim, 0.3)
+    assert not sim.executive_gone() and sim.mode == "executing"
+    run(sim, traj.duration)
+    assert np.allclose(sim.q, goal)
+
+
+def test_franka_stops_for_a_dead_executive_as_robot_sim_does():
+    """The same rule in the real arm's driver (both backends must keep robot_sim's interface)."""
+    from tests.test_franka_core import cmd as fcmd
+    from tests.test_franka_core import connected, plan, tick
+
+    core, arm = connected(watchdog_s=1.0)
+    traj = plan(Q_HOME + np.array([2.0, 0, 0, 0, 0, 0, 0]))
+    arm.apply(core.command(fcmd(trajectory=traj))[1])
+    tick(core, arm, 20, wall=arm.t)
+    assert core.mode == "executing" and core.executive_gone() == []  # never heard from an executive: left alone
+    core.executive_alive(arm.t)
+    tick(core, arm, 10, wall=arm.t)
+    actions = core.executive_gone()
+    assert [type(a).__name__ for a in actions] == ["StopArm"] and not actions[0].estop
+    assert core.mode == "stopping" and core.counts["executive_gone_stops"] == 1 and core.counts["watchdog_stops"] == 0
+    assert core.rejected_reason.startswith("executive gone: its session ended")
+    arm.apply(actions)
+    tick(core, arm, 200, wall=arm.t)
+    assert core.mode == "idle" and core.executive_gone() == [] and core.counts["executive_gone_stops"] == 1
+
+
 def test_a_trajectory_while_moving_is_refused_and_estop_latches():
     traj = parameterize(np.array([Q_HOME, GOAL]), trajectory_id="t")
     sim = RobotSim()

@@ -98,3 +98,54 @@ def test_robot_sim_stops_a_trajectory_when_the_executive_falls_silent(cell):
         bus.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=5) == 0
+
+
+def test_robot_sim_stops_a_trajectory_at_once_when_the_executives_session_ends(cell):
+    """The fast path beside the watchdog: the tasker's liveliness token vanishing (here its
+    session closes; tests/test_faults.py SIGKILLs the real one) stops a running trajectory within
+    0.5 s, long before the watchdog's 1.0 s, with its own reason."""
+    from handover.shared.messages import TaskerState
+
+    port = free_port()
+    env = dict(os.environ, HANDOVER_CELL=cell, HANDOVER_BUS__LISTEN=f'["tcp/127.0.0.1:{port}"]', HANDOVER_HEARTBEAT_S="0.3")
+    proc = subprocess.Popen([sys.executable, "-m", "handover.services.robot_sim"], env=env)
+    watcher = Bus(loopback_settings(connect=[port], cell=cell), "test")
+    tasker = None
+    states, status, heard = [], {}, []
+    try:
+        watcher.subscribe(topics.ROBOT_STATE, lambda s: states.append((time.monotonic(), s)))
+        watcher.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s), service="robot_sim")
+        assert wait_for(lambda: len(states) > 20, 20)
+        tasker = Bus(loopback_settings(connect=[port], cell=cell), "tasker")  # robot_sim listens by now
+        tasker.subscribe(topics.ROBOT_STATE, heard.append)
+        assert wait_for(lambda: len(heard) > 5, 20), "the stand-in tasker never reached robot_sim"
+        tasker.declare_alive()
+        start, goal = Q_HOME.copy(), Q_HOME.copy()
+        goal[0] = 2.5  # a few seconds of motion
+        traj = parameterize(np.array([start, goal]), trajectory_id="long")
+        tasker.publish(topics.TASKER_STATE, TaskerState(stamp_ns=0, cell=cell, tick=1, operator="follow plan"))
+        tasker.publish(topics.ROBOT_COMMAND, RobotCommand(stamp_ns=0, cell=cell, command_id="go-1", kind="trajectory", trajectory=traj))
+        assert wait_for(lambda: states[-1][1].mode == "executing", 5)
+        for k in range(3):  # alive and speaking: the trajectory goes on
+            tasker.publish(topics.TASKER_STATE, TaskerState(stamp_ns=0, cell=cell, tick=2 + k, operator="follow plan"))
+            time.sleep(0.1)
+        assert states[-1][1].mode == "executing"
+        t_gone = time.monotonic()
+        tasker.close()  # its token goes with its session
+        assert wait_for(lambda: states[-1][1].mode != "executing", 5)
+        stopped = next((t, s) for t, s in states if t > t_gone and s.mode != "executing")
+        print(f"robot_sim began to stop {stopped[0] - t_gone:.3f} s after the executive's session ended")
+        assert stopped[0] - t_gone <= 0.5, f"{stopped[0] - t_gone:.2f} s"
+        assert stopped[1].rejected_reason.startswith("executive gone"), stopped[1].rejected_reason
+        assert wait_for(lambda: states[-1][1].mode == "idle", 5)
+        assert states[-1][1].trajectory_progress < 1.0 and not np.allclose(states[-1][1].q, goal)
+        assert wait_for(lambda: status.get("robot_sim") is not None
+                        and status["robot_sim"].detail.get("executive_gone_stops") == 1, 5), status.get("robot_sim")
+        assert status["robot_sim"].detail["watchdog_stops"] == 0 and status["robot_sim"].detail["executive_sessions_ended"] == 1
+        assert proc.poll() is None
+    finally:
+        if tasker is not None:
+            tasker.close()
+        watcher.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0

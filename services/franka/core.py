@@ -169,7 +169,8 @@ class Tracking:
 
 def _empty_counts() -> dict[str, int]:
     return {"accepted": 0, "refused": 0, "trajectories": 0, "completed": 0, "stops": 0, "estops": 0, "grasps": 0,
-            "grasps_held": 0, "moves": 0, "robot_errors": 0, "gripper_errors": 0, "watchdog_stops": 0, "connections_lost": 0}
+            "grasps_held": 0, "moves": 0, "robot_errors": 0, "gripper_errors": 0, "watchdog_stops": 0, "executive_gone_stops": 0,
+            "connections_lost": 0}
 
 
 @dataclass
@@ -217,6 +218,18 @@ class FrankaCore:
     def executive_alive(self, wall: float) -> None:
         """The executive spoke (its TaskerState arrived): the watchdog starts over."""
         self._executive_t = wall
+
+    def executive_gone(self) -> list[Action]:
+        """The executive's session ended (its ``alive/tasker`` token was deleted): a running
+        trajectory stops now, as the watchdog's does, with its own reason; what the robot must do.
+        The same rule as ``RobotSim.executive_gone`` (only once the executive has spoken; the
+        watchdog stays for one that hangs with its session up)."""
+        if self._executive_t is None or self.mode != "executing" or self._run is None or not self.connected:
+            return []
+        self.counts["executive_gone_stops"] += 1
+        self.rejected_command_id, self.rejected_reason = self.last_command_id, \
+            "executive gone: its session ended (alive/tasker token deleted), trajectory stopped"
+        return self._begin_stop(estop=False)
 
     def reconnected(self, caps: Limits | None) -> None:
         """The robot is reachable again (or for the first time); ``caps``: franky's limits."""

@@ -2,7 +2,8 @@
 
 It keeps robot_sim's interface (services/robot_sim/service.py) and adds only what a real arm
 has: subscribe ``robot/command``, publish ``robot/state`` at ``franka.rate_hz`` (>= 100 Hz) from
-the robot's own readings, watch ``tasker/state`` (the watchdog). The loop runs in the main
+the robot's own readings, watch ``tasker/state`` (the watchdog) and the tasker's liveliness token
+(its deletion, a dead executive, stops a running trajectory at once: robot_sim's rule). The loop runs in the main
 thread at a fixed period on the monotonic clock: read the robot, apply queued commands, let
 the core decide, carry out its actions on franky, publish. Commands arrive on Zenoh's thread
 and only go into a bounded queue there.
@@ -27,7 +28,7 @@ from collections import deque
 from handover.services.franka.core import FrankaCore
 from handover.services.franka.link import FrankyLink, LinkError, MotionError
 from handover.shared import topics
-from handover.shared.runtime import CommandInbox, ServiceContext, paced, service_main, tick_rate
+from handover.shared.runtime import CommandInbox, PeerGone, ServiceContext, paced, service_main, tick_rate
 
 NAME = "franka"
 QUEUE_DEPTH = 256
@@ -42,6 +43,7 @@ def setup(ctx: ServiceContext):
     link = FrankyLink(cfg)
     commands = CommandInbox(ctx, QUEUE_DEPTH)
     executive = ctx.bus.latest(topics.TASKER_STATE)
+    gone = PeerGone(ctx, "tasker")  # the executive's liveliness token deleted: stop at once (robot_sim's rule)
     ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
     clocks: deque[tuple[float, float]] = deque(maxlen=int(cfg.rate_hz * 2))
     """(wall, robot) clock pairs: a simulator on a busy machine runs slower than real time."""
@@ -61,7 +63,8 @@ def setup(ctx: ServiceContext):
                 "tracking_trajectory": tr.trajectory_id or None, "tracking_max_rad": None if tr.max_rad is None else round(tr.max_rad, 5),
                 "tracking_rms_rad": None if tr.rms_rad is None else round(tr.rms_rad, 5),
                 "settle_s": None if tr.settle_s is None else round(tr.settle_s, 3),
-                "dropped_commands": commands.dropped, **figures, **core.counts}
+                "dropped_commands": commands.dropped,
+                "executive_sessions_ended": gone.deletions, **figures, **core.counts}
 
     ctx.detail_fn = detail
     period = 1.0 / cfg.rate_hz
@@ -132,6 +135,11 @@ def setup(ctx: ServiceContext):
                 carry_out(actions)
         if executive.take(timeout=0) is not None:
             core.executive_alive(now)
+        if gone.take() and link.connected:
+            stop = core.executive_gone()
+            if stop:
+                log.warning("the executive's session ended mid-trajectory: stopping the arm")
+                carry_out(stop)
         if link.connected:
             carry_out(core.step())
         state = core.state(ctx.clock.now_ns(), ctx.settings.cell)

@@ -18,7 +18,7 @@ types, defaults and constraints the services start with.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
@@ -37,7 +37,8 @@ from handover.shared.messages import (
 )
 
 METHODS: tuple[str, ...] = ("ours", "simple", "handpose")
-OUTCOMES: tuple[str, ...] = ("success", "hand_contact", "object_drop", "timeout", "aborted")
+OUTCOMES: tuple[str, ...] = get_args(TrialOutcome)
+"""Every outcome the messages allow, in their order (one list: a new outcome cannot miss the table)."""
 
 
 class Out(BaseModel):

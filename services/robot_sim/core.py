@@ -59,6 +59,9 @@ from handover.shared.panda import (
 )
 from handover.shared.settings import RobotSimSettings
 
+EXECUTIVE = "tasker"
+"""The service whose liveliness token robot backends watch (:meth:`RobotSim.executive_gone`)."""
+
 TABLE_TOP = 0.0
 """panda_link0's z of the table top: where a released block lands."""
 
@@ -115,7 +118,7 @@ class RobotSim:
         """Its full extents along its own axes while attached."""
         self.object_position: np.ndarray | None = None
         self.counts = {"accepted": 0, "refused": 0, "trajectories": 0, "stops": 0, "grasps_held": 0, "closed_empty": 0,
-                       "watchdog_stops": 0}
+                       "watchdog_stops": 0, "executive_gone_stops": 0}
 
     # -- inputs ---------------------------------------------------------------------------------
 
@@ -182,6 +185,24 @@ class RobotSim:
     def executive_alive(self) -> None:
         """The executive spoke (its TaskerState arrived): the watchdog starts over."""
         self._executive_t = self.t
+
+    def executive_gone(self) -> bool:
+        """The executive's session ended (its liveliness token ``alive/tasker`` was deleted: the
+        process died or stopped): a running trajectory stops now, smoothly, as the watchdog's
+        does, and says why. True when it stopped one.
+
+        Why both: the watchdog waits ``watchdog_s`` (1.0 s: shorter stopped healthy trials on a
+        loaded two-core machine) because silence may only be a late tick; a deleted token is no
+        guess, Zenoh says the session is gone, so there is nothing to wait for. The watchdog stays
+        the net for an executive that hangs with its session alive. Only once the executive has
+        spoken (as the watchdog): a robot driven without one (the CLI, a test) is left alone."""
+        if self._executive_t is None or self.mode != "executing":
+            return False
+        self.counts["executive_gone_stops"] += 1
+        self.rejected_command_id, self.rejected_reason = self.last_command_id, \
+            f"executive gone: its session ended (alive/{EXECUTIVE} token deleted), trajectory stopped"
+        self._begin_stop(latch=False)
+        return True
 
     def step(self, dt: float) -> None:
         """Advance the simulation by ``dt`` seconds."""

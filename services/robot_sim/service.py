@@ -19,10 +19,15 @@ Zenoh's thread and only go into a bounded queue there.
 The watchdog: it also reads ``tasker/state``. Once the executive has spoken, a trajectory
 running while it has been silent for ``robot_sim.watchdog_s`` is stopped smoothly, and the stop
 is reported as the last refusal (killing the tasker mid-trial used to leave the arm finishing
-its trajectory with no one watching the person).
+its trajectory with no one watching the person). A dead executive is not waited for: robot_sim
+also watches the tasker's liveliness token (``alive/tasker``, declared by every service's runner),
+and its deletion (the tasker's session ended: killed, crashed, stopped) stops a running
+trajectory at the next control step, the same smooth stop, with its own reason
+(``RobotSim.executive_gone``). The watchdog stays for an executive that hangs with its session up.
 
 Status detail: the measured loop rate, the core's counts (accepted, refused, stops, grasps
-held, closes on nothing, watchdog stops), the mode, and the last refusal.
+held, closes on nothing, watchdog stops, stops for a
+vanished executive), the mode, and the last refusal.
 """
 
 from __future__ import annotations
@@ -31,9 +36,9 @@ import logging
 import time
 from collections import deque
 
-from handover.services.robot_sim.core import RobotSim
+from handover.services.robot_sim.core import EXECUTIVE, RobotSim
 from handover.shared import topics
-from handover.shared.runtime import CommandInbox, ServiceContext, paced, service_main, tick_rate
+from handover.shared.runtime import CommandInbox, PeerGone, ServiceContext, paced, service_main, tick_rate
 
 NAME = "robot_sim"
 QUEUE_DEPTH = 256
@@ -48,12 +53,13 @@ def setup(ctx: ServiceContext):
     commands = CommandInbox(ctx, QUEUE_DEPTH)
     truth = ctx.bus.latest(topics.TRUTH)
     executive = ctx.bus.latest(topics.TASKER_STATE)  # the watchdog's input: the executive's 10 Hz state
+    gone = PeerGone(ctx, EXECUTIVE)  # the fast path: the executive's liveliness token deleted
     ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
 
     def detail() -> dict:
         return {"rate_hz": round(tick_rate(ticks), 1), "mode": sim.mode, "gripper_width": round(sim.width, 4),
                 "holding": int(sim.holding), "dropped_commands": commands.dropped,
-                "last_refusal": sim.rejected_reason or None, **sim.counts}
+                "executive_sessions_ended": gone.deletions, "last_refusal": sim.rejected_reason or None, **sim.counts}
 
     ctx.detail_fn = detail
     period = 1.0 / cfg.rate_hz
@@ -71,6 +77,8 @@ def setup(ctx: ServiceContext):
                 sim.observe_truth(seen)
             if executive.take(timeout=0) is not None:
                 sim.executive_alive()
+            if gone.take() and sim.executive_gone():
+                log.warning("the executive's session ended mid-trajectory: stopping the arm")
             now = time.monotonic()
             elapsed, last = now - last, now
             while elapsed > 1e-9:

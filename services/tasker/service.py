@@ -20,14 +20,24 @@ Records: each finished trial's record is put once on ``trial``; the last TRIAL_B
 published, also answer the ``tasker/trials`` queryable, from which a panel that was down when
 one was put catches up (services/panel).
 
+The journal (services/tasker/journal.py): the trial under way is kept in a small file
+(``tasker.journal_file``) after every tick where it changed, and removed once its record is out. A
+tasker that starts and finds one (its predecessor died mid-trial) publishes that trial's record
+as ``interrupted`` (on ``trial`` and into the backlog, once a robot state says its session is
+routed, at most RECOVERED_WAIT_S after start), then removes it. A journal that does not parse is
+refused, named and set aside; one that cannot be written is off, said in the heartbeat; neither
+stops the executive. A deliberate stop (SIGTERM) removes the journal: only a death leaves one.
+
 Status detail: the operator, the trial, tick count, tick jitter p50 / p99 / max (ms, lateness
 of each tick against its slot over the last ``JITTER_WINDOW`` ticks), tick compute time p99,
-trials finished and the core's counters.
+trials finished, the journal (its file, or why it is off), trials recovered from it, and the core's
+counters.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -36,14 +46,15 @@ from collections import deque
 import numpy as np
 
 from handover.services.tasker.core import Executive, Observation, PlanReply, Seen
+from handover.services.tasker.journal import REASON, JournalError, TrialJournal, cut_off_record, journal_path, open_trial
 from handover.shared import topics
 from handover.shared.bus import BusError
 from handover.shared.codec import DecodeError
 from handover.shared.messages import (
+    TRIAL_BACKLOG_MAX,
     Control,
     PlanRequest,
     RobotCommand,
-    TRIAL_BACKLOG_MAX,
     TaskerState,
     TrialBacklog,
     TrialRecord,
@@ -55,6 +66,9 @@ JITTER_WINDOW = 600
 """Ticks kept for the jitter percentiles (a minute at 10 Hz)."""
 MAX_LAG_TICKS = 5
 """Fallen this many ticks behind (a stalled machine): restart the schedule rather than burst."""
+RECOVERED_WAIT_S = 2.0
+"""A dead tasker's trial is published once a robot state has arrived (this session's routes are up:
+a put in the first instants after joining may reach no one) or this long after start."""
 
 log = logging.getLogger("handover.tasker")
 
@@ -161,7 +175,8 @@ def setup(ctx: ServiceContext):
                 "method": core.method, **percentiles_ms("tick_jitter", late),
                 "tick_jitter_max_ms": round(float(late.max()), 2) if late.size else None,
                 **percentiles_ms("tick_compute", comp, (99,)),
-                "trials_done": len(core.records), **core.counts}
+                "trials_done": len(core.records), "journal": journal.status, "trials_recovered": recovered["n"],
+                "journal_refused": recovered["refused"], **core.counts}
 
     ctx.detail_fn = detail
     period = 1.0 / cfg.tick_hz
@@ -169,6 +184,48 @@ def setup(ctx: ServiceContext):
     backlog: deque[TrialRecord] = deque(maxlen=TRIAL_BACKLOG_MAX)
     ctx.bus.queryable(topics.TRIALS, lambda q: TrialBacklog(stamp_ns=ctx.clock.now_ns(), cell=ctx.settings.cell,
                                                             records=list(backlog.copy())))  # copy: atomic beside append
+    journal = TrialJournal(journal_path(ctx.settings), ctx.settings.cell)
+    recovered = {"record": None, "n": 0, "refused": None}
+    try:
+        entry = journal.load()
+    except JournalError as exc:  # refused, set aside: the tasker runs on without it
+        entry = None
+        recovered["refused"] = str(exc)[:200]
+        log.error("journal refused: %s", exc)
+        ctx.bus.counters.error("journal", str(exc), decode_error=False, code="journal")
+    if entry is not None:
+        rec = cut_off_record(entry, 0)  # stamped when published: by then the clock follows the replay's
+        log.warning("trial %s was under way when tasker pid %d stopped (%.1f s in): its record says %s (%s)",
+                    entry.trial_id, entry.pid, entry.duration_s, rec.outcome, REASON)
+        recovered["record"] = rec
+    started = time.monotonic()
+
+    def publish_recovered() -> None:
+        rec = recovered["record"]
+        if rec is None or (inputs.robot is None and time.monotonic() - started < RECOVERED_WAIT_S):
+            return
+        rec = rec.model_copy(update={"stamp_ns": ctx.clock.now_ns()})
+        backlog.append(rec)  # as every record: the backlog holds what was put, the same bytes
+        ctx.bus.publish(topics.TRIAL, rec)
+        recovered["record"], recovered["n"] = None, recovered["n"] + 1
+        journal.clear()
+
+    start_ns: dict[str, int] = {}  # the open trial's start in the run's time base, reckoned once
+
+    def keep_journal(now: float) -> None:
+        if recovered["record"] is not None:
+            return  # the file still holds the dead tasker's trial until its record is out (2 s at most)
+        t = core.trial
+        if t is None:
+            start_ns.clear()
+            journal.keep(None)
+            return
+        if t.trial_id not in start_ns:
+            start_ns.clear()
+            start_ns[t.trial_id] = ctx.clock.now_ns() - int((time.monotonic() - t.started) * 1e9)
+        method = core.goal.method if core.goal is not None else core.method  # as Executive.finish names it
+        journal.keep(open_trial(t, now, cell=ctx.settings.cell, method=method, scenario=core.scenario,
+                                started_ns=start_ns[t.trial_id], pid=os.getpid()))
 
     def send(msgs) -> None:
         for m in msgs:
@@ -198,18 +255,35 @@ def setup(ctx: ServiceContext):
                 t0, k, slot = now, 0, now
             lateness.append(now - slot)
             try:
+                publish_recovered()
+            except Exception as exc:  # noqa: BLE001 - never the executive's end: tried again next tick
+                ctx.bus.counters.error("journal", f"publishing the recovered trial: {type(exc).__name__}: {exc}", decode_error=False)
+            try:
                 out = core.tick(inputs.observation(worker.drain()), now)
             except Exception as exc:  # a bug on odd input must not end the loop: count it, go on
                 ctx.bus.counters.error("tick", f"{type(exc).__name__}: {exc}", decode_error=False)
                 log.exception("tick %d failed", core.tick_count)
                 out = []
-            send(out)
+            send(out)  # a finished trial's record is out before its journal goes
+            try:
+                keep_journal(now)
+            except Exception as exc:  # noqa: BLE001 - a journal bug must not stop the executive either
+                ctx.bus.counters.error("journal", f"{type(exc).__name__}: {exc}", decode_error=False)
             compute.append(time.monotonic() - now)
             st = out[-1] if out and isinstance(out[-1], TaskerState) else None
             if st is not None:
                 last["operator"], last["trial"] = st.operator, st.trial_id
                 ctx.state = st.operator
             k += 1
+        # a deliberate stop (SIGTERM, SIGINT): the journal is for deaths the tasker cannot speak
+        # for. Left behind, the next start on this cell (another run, another day) would put this
+        # session's last trial into that run's records; so it goes, and a trial under way now ends
+        # without a record, as a run's last trial always did (a dead predecessor's stays if its
+        # record is not out yet)
+        if recovered["record"] is None:
+            if core.trial is not None:
+                log.info("stopping with trial %s under way: it gets no record", core.trial.trial_id)
+            journal.clear()
 
     return loop
 

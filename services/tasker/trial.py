@@ -4,7 +4,8 @@ A trial starts at the first detection of a hand holding the block (an empty hand
 handover) and ends when the block is dropped at the drop pose (``success``), when it has lasted
 ``trial_timeout_s`` (``timeout``), when no holding hand has been seen for ``hand_gone_s`` while
 the robot holds nothing (``aborted``: the person left), when the block leaves the gripper before
-the drop (``object_drop``), or on a stop / estop control (``aborted``).
+the drop (``object_drop``), or on a stop / estop control (``aborted``). A trial whose tasker dies
+gets its record from the next tasker, out of the journal (``interrupted``: services/tasker/journal.py).
 
 Metrics, as the paper defines them, on the executive's clock:
 
