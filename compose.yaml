@@ -177,8 +177,10 @@ services:
     environment:
       <<: *handover-env
       HANDOVER_BUS__USER: tasker
+      HANDOVER_CACHE_DIR: /var/lib/handover  # the trial journal (runs/): a restarted tasker publishes a killed one's trial
     volumes:
       - bus-tasker:/run/handover-bus:ro
+      - tasker-data:/var/lib/handover
 
   robot_sim:
     <<: *handover
@@ -286,3 +288,4 @@ volumes:
   bus-ros_bridge:
   bus-panel:
   panel-data:
+  tasker-data:

@@ -76,13 +76,14 @@ def test_the_router_requires_credentials_and_each_service_has_only_its_own(compo
         svc = services[name]
         env = svc["environment"]
         assert env["HANDOVER_BUS__USER"] == name and env["HANDOVER_BUS__MODE"] == "client"
-        own = {"/run/handover-bus": f"bus-{name}", **({"/var/lib/handover": "panel-data"} if name == "panel" else {})}
+        data = {"panel": "panel-data", "tasker": "tasker-data"}  # the panel's ledger, the tasker's trial journal
+        own = {"/run/handover-bus": f"bus-{name}", **({"/var/lib/handover": data[name]} if name in data else {})}
         assert _mounts(svc) == own, f"{name} must see its own password only"
         assert env["HANDOVER_BUS__PASSWORD_FILE"] == "/run/handover-bus/password"
         assert env["HANDOVER_BUS__ROOT_CA_FILE"] == "/run/handover-bus/ca.pem"  # zenohd's CA, from the same volume
         assert "HANDOVER_BUS__PASSWORD" not in env  # never a password in the compose file
         assert svc["depends_on"]["bus-keys"]["condition"] == "service_completed_successfully"
-    assert set(compose["volumes"]) == {"bus-router", *(f"bus-{s}" for s in ALL_SERVICES), "panel-data"}
+    assert set(compose["volumes"]) == {"bus-router", *(f"bus-{s}" for s in ALL_SERVICES), "panel-data", "tasker-data"}
 
 
 def test_the_key_job_writes_a_router_config_that_admits_each_service(compose, tmp_path, monkeypatch):
@@ -399,6 +400,23 @@ def test_what_the_panel_writes_goes_to_its_volume_and_the_image_prepares_it(comp
     keys = compose["services"]["bus-keys"]["command"]
     uid = re.search(r"--uid (\d+)", next(ln for ln in _instructions() if "useradd" in ln))[1]
     assert keys[keys.index("--owner") + 1] == f"{uid}:{uid}"  # the image's user reads the password files
+
+
+def test_the_tasker_journals_its_trial_on_its_own_volume(compose, monkeypatch):
+    """The tasker's trial journal (a killed tasker's trial gets its record from it) lands on the
+    tasker's volume, not on the read-only root where it could not be written (journal off)."""
+    from handover.services.tasker.journal import journal_path
+
+    svc = compose["services"]["tasker"]
+    for k, v in svc["environment"].items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(Path, "is_file", lambda p: str(p) in ("/run/handover-bus/password", "/run/handover-bus/ca.pem") or os.path.isfile(p))
+    s = Settings()
+    monkeypatch.undo()
+    volume_dirs = [t for t, v in _mounts(svc).items() if v == "tasker-data"]
+    assert volume_dirs == [str(s.cache_root())]
+    assert journal_path(s).is_relative_to(volume_dirs[0])
+    assert svc.get("read_only", compose["services"]["panel"].get("read_only"))  # the root stays read-only
 
 
 def _probe(svc: dict, env: dict, cwd: Path) -> subprocess.CompletedProcess:
