@@ -14,6 +14,19 @@ the RobotStates the driver publishes, on this process's clock:
   out; figures from that publish to the first RobotState in mode ``estopped`` and to the first
   with every joint slower than ``still_rad_s`` (then it is checked to stay put for
   ``STAY_S``). The speed at the estop is reported: stopping is physics, not only latency.
+- ``panel_estop``: the deployed path, end to end. A second composition on the same franky-sim,
+  started as ``handover up --only franka,panel`` starts it (:class:`handover.launcher.Launcher`:
+  the bus router in this process on TLS, each service its own process joining it as its own
+  user with the generated credentials, verifying the router with the generated CA); this
+  process joins as the ``cli`` user, sends the trajectories and watches. With the arm under
+  way (at ``ESTOP_AT`` of a trajectory), an HTTP client POSTs ``/api/estop`` (no token: the
+  panel's e-stop needs none); figures from the moment the POST goes out to (a) the first
+  RobotState in mode ``stopping`` or ``estopped`` (the driver took the stop and began it) and
+  (b) the first with every joint slower than ``still_rad_s`` (standing still), checked to
+  stay put for ``STAY_S``. Beside (b), each stop's physical minimum: the fastest joint's speed
+  at the POST over its acceleration limit (what no software can beat, jerk aside). The latch
+  is cleared with the panel's authorised ``reset`` between trials. The issue's target, p99 <=
+  ``TARGET_P99_MS``, is judged on (a); (b) is reported against the physics.
 - ``rate``: RobotStates per second over the run, and the slowest one-second window.
 """
 
@@ -23,16 +36,18 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
 
+import httpx
 import numpy as np
 
 from handover.frankysim import STILL_RAD_S, FrankySim, driver_env
 from handover.services.planner.timing import parameterize
 from handover.shared import topics
-from handover.shared.bus import Bus, free_port, wait_for
+from handover.shared.bus import Bus, free_port, free_port_block, wait_for
 from handover.shared.messages import RobotCommand, RobotState, Trajectory
 from handover.shared.motion import sample
 from handover.shared.panda import FR3_LIMITS, PANDA_LIMITS
@@ -53,6 +68,11 @@ TRACK_OFFSETS = (
 """Goals of the tracking runs, relative to franky-sim's start pose (all within the FR3's range)."""
 ESTOP_SWING = np.array([1.0, 0.3, 0.0, 0.3, 0.0, 0.0, 0.0])
 """The estop runs swing this far and back, alternately."""
+TARGET_P99_MS = 50.0
+"""The issue's e-stop target (p99), judged on the panel's POST to the stop begun."""
+PANEL_SERVICES = ("franka", "panel")
+PANEL_TRIALS = 20
+"""E-stops through the panel by default (each about 3 s: out, stop, reset, back)."""
 
 
 def _stats_ms(values_s: list[float]) -> dict | None:
@@ -197,10 +217,112 @@ def estops(b: _Bench, q0: np.ndarray, n: int) -> dict:
             "stayed_still": stayed}
 
 
-def run(n_estops: int = 10, log=None) -> dict:
-    """The whole bench (about 30 s on two cores); figures as documented in the module."""
+def _physical_min_s(dq) -> float:
+    """The shortest stop from joint speeds ``dq`` at the driver's acceleration limits (the FR3's,
+    within franky's caps; an estop runs at franky's maximum dynamics): the slowest joint to stop."""
+    return float(np.max(np.abs(np.asarray(dq)) / LIMITS.a_max))
+
+
+def panel_estops(sim_host: str, n: int, say) -> dict:
+    """``n`` e-stops from the panel's POST /api/estop through the deployed composition (see the
+    module docstring, ``panel_estop``), on franky-sim at ``sim_host``."""
+    from handover.launcher import Launcher, joining, supervise
+
+    cell = "fpanel" + uuid.uuid4().hex[:6]
+    settings = Settings(cell=cell, launcher={"base_port": free_port_block(6)})
+    http_port, token = free_port(), uuid.uuid4().hex
+    env = {**driver_env(sim_host), "HANDOVER_PANEL__PORT": str(http_port), "HANDOVER_PANEL__TOKEN": token,
+           "HANDOVER_PANEL__REQUIRED": '["franka"]', "HANDOVER_PANEL__TRIALS_DB": ":memory:", "HANDOVER_PANEL__CATCH_UP_S": "0",
+           "HANDOVER_HEARTBEAT_S": "0.5", "HANDOVER_TELEMETRY__SINK": "off"}
+    out = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (the children's output, shown when they fail; closed once they stopped)
+    launcher = Launcher(settings, PANEL_SERVICES, env=env, output=out)
+    stop = threading.Event()
+    runner = supervise(launcher, stop)
+    watch = _Watch()
+    to_mode, to_still, phys, speeds, http_ms, stayed, missed, pace = [], [], [], [], [], 0, 0, None
+
+    def tail() -> str:
+        out.seek(0)
+        return out.read()[-1500:]
+
+    try:
+        with Bus(joining(settings, [launcher.endpoint("franka")]), "bench") as bus, \
+                httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=5.0) as http:
+            bus.subscribe(topics.ROBOT_STATE, watch.on_state)
+            bus.subscribe(topics.STATUS, lambda st: setattr(watch, "status", st), service="franka")
+
+            def ready() -> bool:
+                try:
+                    return http.get("/readyz").status_code == 200
+                except httpx.HTTPError:
+                    return False
+
+            if not wait_for(lambda: ready() and watch.count() > 20, 90, 0.2):
+                raise RuntimeError(f"the panel and the franka service did not come up: {tail()}")
+            b = _Bench(bus, watch, cell, say)
+            q0 = np.array(watch.last().q)
+            auth = {"Authorization": f"Bearer {token}"}
+            say(f"panel e-stops: {n}, POST /api/estop through the launcher's router (TLS) to the franka service")
+            for i in range(n):
+                traj = b.plan(q0 + (ESTOP_SWING if i % 2 == 0 else -ESTOP_SWING))
+                b.run(traj)
+                tid = traj.trajectory_id
+                wait_for(lambda tid=tid: b.watch.last().trajectory_id == tid and b.watch.last().trajectory_progress >= ESTOP_AT,
+                         traj.duration * ESTOP_AT + 5, 0.001)
+                dq = b.watch.last().dq
+                k = watch.count()
+                t0 = time.perf_counter()
+                r = http.post("/api/estop")
+                http_ms.append((time.perf_counter() - t0) * 1e3)
+                r.raise_for_status()
+                ok = wait_for(lambda k=k: any(s.mode == "estopped" and max(abs(v) for v in s.dq) < STILL_RAD_S
+                                              for _t, s in watch.since(k)), 5, 0.001)
+                seen = [(t, s) for t, s in watch.since(k) if t >= t0]
+                t_mode = next((t for t, s in seen if s.mode in ("stopping", "estopped")), None)
+                still = None if t_mode is None else next(((t, s) for t, s in seen if t >= t_mode and max(abs(v) for v in s.dq) < STILL_RAD_S), None)
+                if not ok or still is None:
+                    missed += 1
+                    say(f"panel e-stop {i + 1}/{n}: missed")
+                else:
+                    speeds.append(float(np.abs(dq).max()))
+                    phys.append(_physical_min_s(dq))
+                    to_mode.append(t_mode - t0)
+                    to_still.append(still[0] - t0)
+                    q_stop = np.asarray(still[1].q)
+                    time.sleep(STAY_S)
+                    drift = max(float(np.abs(np.asarray(s.q) - q_stop).max()) for t, s in watch.since(k) if t >= still[0])
+                    stayed += drift <= STAY_RAD
+                    say(f"panel e-stop {i + 1}/{n} at {speeds[-1]:.2f} rad/s: stop begun {to_mode[-1] * 1e3:.1f} ms, standing still "
+                        f"{to_still[-1] * 1e3:.0f} ms (physics: at least {phys[-1] * 1e3:.0f} ms)")
+                http.post("/api/control", json={"action": "reset"}, headers=auth).raise_for_status()
+                if not wait_for(lambda: watch.last().mode == "idle", 5, 0.005):
+                    raise RuntimeError(f"the e-stop latch did not clear on the panel's reset: {watch.last()}")
+                back = b.plan(q0)
+                b.run(back)
+                b.idle(back.duration + 10)
+            pace = watch.status.detail.get("robot_clock_rate") if watch.status is not None else None
+    finally:
+        stop.set()
+        runner.join(timeout=20)
+        out.close()
+    begun = _stats_ms(to_mode)
+    return {"n": n, "missed": missed, "path": "HTTP POST /api/estop -> panel -> router (TLS, ACL) -> franka service -> franky-sim; "
+                                              "RobotState back through the router",
+            "speed_at_estop_rad_s": round(float(np.median(speeds)), 3) if speeds else None,
+            "speed_at_estop_max_rad_s": round(float(np.max(speeds)), 3) if speeds else None,
+            "to_stop_begun": begun, "to_standing_still": _stats_ms(to_still), "physical_min": _stats_ms(phys),
+            "http_round_trip": _stats_ms([v / 1e3 for v in http_ms]), "still_rad_s": STILL_RAD_S, "stayed_still": stayed,
+            "robot_clock_rate": pace, "target_p99_ms": TARGET_P99_MS,
+            "target_met_stop_begun": None if begun is None or missed else begun["p99_ms"] <= TARGET_P99_MS}
+
+
+def run(n_estops: int = 10, log=None, n_panel: int = PANEL_TRIALS) -> dict:
+    """The whole bench (about 70 s on two cores, 30 s without the panel); figures as documented in the
+    module. ``n_panel``: e-stops through the panel (0: none)."""
     if n_estops < 1:
         raise ValueError("n_estops must be at least 1")
+    if n_panel < 0:
+        raise ValueError("n_panel must be 0 or more")
     say = log or (lambda _m: None)
     cell = "fbench" + uuid.uuid4().hex[:6]
     port, me = free_port(), free_port()
@@ -236,5 +358,7 @@ def run(n_estops: int = 10, log=None) -> dict:
                 driver.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 driver.kill()
+        # the deployed path: a panel and a franka service of their own, through the launcher's router
+        panel = panel_estops(sim.host, n_panel, say) if n_panel else None
     return {"robot": "franky-sim FR3 (MuJoCo), franka driver at its defaults, model fr3", "tracking": track, "estop": stops,
-            "rate": rate}
+            "panel_estop": panel, "rate": rate}

@@ -253,8 +253,8 @@ def test_the_bench_measures_tracking_estop_and_rate_on_franky_sim():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-m", "handover.cli", "franka", "bench", "--estops", "2", "--json"], capture_output=True,
-                         text=True, timeout=240)
+    out = subprocess.run([sys.executable, "-m", "handover.cli", "franka", "bench", "--estops", "2", "--estop-trials", "3", "--json"],
+                         capture_output=True, text=True, timeout=280)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout)
     tr, es, rate = r["tracking"], r["estop"], r["rate"]
@@ -264,3 +264,9 @@ def test_the_bench_measures_tracking_estop_and_rate_on_franky_sim():
     assert es["n"] == 2 and es["missed"] == 0 and es["stayed_still"] == 2 and es["speed_at_estop_rad_s"] > 1.0
     assert es["to_stop_begun"]["p99_ms"] < es["to_standing_still"]["p50_ms"] < 2000
     assert rate["mean_hz"] >= 95 and rate["slowest_1s_window"] >= 50  # no stall (a busy machine costs a few states)
+    pe = r["panel_estop"]  # the panel's POST /api/estop through the launcher's router to the franka service
+    assert pe["n"] == 3 and pe["missed"] == 0 and pe["stayed_still"] == 3 and pe["speed_at_estop_rad_s"] > 1.0, pe
+    begun, still, least = pe["to_stop_begun"], pe["to_standing_still"], pe["physical_min"]
+    assert 0 < begun["min_ms"] and begun["p99_ms"] < still["p50_ms"] < 2000, pe
+    assert still["min_ms"] >= least["min_ms"] > 100, pe  # no stop beats the physics: ~2 rad/s at 10 rad/s^2 is 200 ms
+    assert pe["target_met_stop_begun"] == (begun["p99_ms"] <= pe["target_p99_ms"] == 50.0)
