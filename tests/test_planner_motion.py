@@ -132,6 +132,27 @@ def test_time_parameterization_respects_limits_and_follows_the_segments():
             assert np.linalg.norm(off - (off @ d) * d) < 1e-9
 
 
+def test_time_parameterization_limits_jerk_at_the_controllers_rate():
+    """Sampled at a Franka controller's 1 kHz, the acceleration changes by at most J_MAX per
+    millisecond (the ramps the controller needs); with the jerk unbounded it jumps from rest to
+    full acceleration within one cycle, which a real arm refuses."""
+    from handover.shared.panda import J_MAX
+
+    path = np.stack([Q_HOME, Q_HOME + np.array([0.6, -0.4, 0.5, -0.6, 0.7, 0.5, -0.8])])
+    dt = 0.001
+
+    def worst(traj) -> float:
+        t, v = np.asarray(traj.times), np.asarray(traj.velocities)
+        a = np.diff(v, axis=0) / np.diff(t)[:, None]  # mean acceleration over each 1 ms cycle
+        return float((np.abs(np.diff(a, axis=0)) / (J_MAX * dt)).max())
+
+    limited, unbounded = parameterize(path, dt=dt), parameterize(path, dt=dt, max_jerk=None)
+    _check_limits(limited)
+    assert worst(limited) <= 1.0 + 1e-6
+    assert worst(unbounded) > 1.5  # the check can fail: the unbounded profile jumps
+    assert limited.times[-1] - unbounded.times[-1] < 0.02  # the ramps cost milliseconds
+
+
 def test_time_parameterization_refuses_bad_paths():
     with pytest.raises(ValueError, match="joint limits"):
         parameterize(np.stack([Q_HOME, Q_MAX + 0.1]))

@@ -8,8 +8,12 @@ limits projected on the segment's direction d (``min_i V_MAX_i / |d_i|`` and lik
 acceleration), and q = a + s d. Every joint therefore moves in proportion, exactly along the
 checked segment, within ``V_MAX`` and ``A_MAX``. (Ruckig's own phase synchronisation of
 seven DoF drifted off the line by 0.2 mrad with unbounded jerk, measured; the scalar
-profile cannot.) Jerk is unbounded unless ``max_jerk`` is given: the issue asks for Franka's
-velocity and acceleration limits. Simplified paths have few waypoints, so the stops cost little;
+profile cannot.) Jerk is limited too, by default to the Panda's datasheet (``J_MAX``): a
+Franka's controller runs at 1 kHz and refuses a command whose acceleration jumps ("joint
+motion generator acceleration discontinuity"); without a jerk limit the profile switches from 0
+to full acceleration between two of its cycles. At the Panda's 3,750-10,000 rad/s^3 the ramps
+last 1-4 ms per start and stop, a few milliseconds per segment (``max_jerk=None``: unbounded, the
+profile this module made before). Simplified paths have few waypoints, so the stops cost little;
 the approach path is first reduced to the fewest segments that stay on the Cartesian line.
 
 The result is sampled every ``dt`` plus each segment's end, with ruckig's exact velocities.
@@ -22,7 +26,7 @@ import math
 import numpy as np
 
 from handover.shared.messages import Trajectory
-from handover.shared.panda import A_MAX, Q_MAX, Q_MIN, V_MAX
+from handover.shared.panda import A_MAX, J_MAX, Q_MAX, Q_MIN, V_MAX
 
 DEFAULT_DT = 0.01
 """Sample period of the output (s)."""
@@ -31,9 +35,10 @@ MIN_SEGMENT = 1e-9
 
 
 def parameterize(path: np.ndarray, dt: float = DEFAULT_DT, max_velocity: np.ndarray = V_MAX,
-                 max_acceleration: np.ndarray = A_MAX, max_jerk: np.ndarray | None = None,
+                 max_acceleration: np.ndarray = A_MAX, max_jerk: np.ndarray | None = J_MAX,
                  trajectory_id: str = "") -> Trajectory:
-    """Time a waypoint path (N, 7) rest-to-rest through every waypoint, within the limits.
+    """Time a waypoint path (N, 7) rest-to-rest through every waypoint, within the limits
+    (velocity, acceleration, and jerk unless ``max_jerk`` is None).
 
     Raises ValueError for a path that is not finite, not (N, 7), or outside the joint limits."""
     import ruckig
