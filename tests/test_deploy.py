@@ -380,17 +380,24 @@ def test_every_container_is_locked_down_and_limited(compose):
             assert svc.get("user") in (None, "1000", "1000:1000"), f"{name} runs as {svc.get('user')}"
 
 
+def _settings_inside(svc: dict, monkeypatch) -> Settings:
+    """The Settings a container of ``svc`` starts with: its compose environment, and the bus
+    files its volume mounts taken as present."""
+    for k, v in svc["environment"].items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(Path, "is_file", lambda p: str(p) in ("/run/handover-bus/password", "/run/handover-bus/ca.pem") or os.path.isfile(p))
+    s = Settings()
+    monkeypatch.undo()
+    return s
+
+
 def test_what_the_panel_writes_goes_to_its_volume_and_the_image_prepares_it(compose, monkeypatch):
     """Only the panel writes files (its trial ledger and token, under the cache root); with a
     read-only root they must land on its own volume, which the image creates for its user."""
     from handover.services.panel.ledger import runs_dir, trials_path
 
     svc = compose["services"]["panel"]
-    for k, v in svc["environment"].items():
-        monkeypatch.setenv(k, v)
-    monkeypatch.setattr(Path, "is_file", lambda p: str(p) in ("/run/handover-bus/password", "/run/handover-bus/ca.pem") or os.path.isfile(p))
-    s = Settings()
-    monkeypatch.undo()
+    s = _settings_inside(svc, monkeypatch)
     volume_dirs = [t for t, v in _mounts(svc).items() if v == "panel-data"]
     assert volume_dirs == [str(s.cache_root())]
     for path in (runs_dir(s), trials_path(s)):
@@ -408,11 +415,7 @@ def test_the_tasker_journals_its_trial_on_its_own_volume(compose, monkeypatch):
     from handover.services.tasker.journal import journal_path
 
     svc = compose["services"]["tasker"]
-    for k, v in svc["environment"].items():
-        monkeypatch.setenv(k, v)
-    monkeypatch.setattr(Path, "is_file", lambda p: str(p) in ("/run/handover-bus/password", "/run/handover-bus/ca.pem") or os.path.isfile(p))
-    s = Settings()
-    monkeypatch.undo()
+    s = _settings_inside(svc, monkeypatch)
     volume_dirs = [t for t, v in _mounts(svc).items() if v == "tasker-data"]
     assert volume_dirs == [str(s.cache_root())]
     assert journal_path(s).is_relative_to(volume_dirs[0])
