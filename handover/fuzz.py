@@ -477,6 +477,7 @@ LISTENERS: dict[str, dict[str, int]] = {
     "truth": {"robot_sim": 1, "tasker": 1},
     "grasp": {"tasker": 1, "panel": 1},
     "planner/plan": {"planner": 1},
+    "tasker/trials": {"tasker": 1},
     "robot/state": {"tasker": 1, "panel": 1},
     "robot/command": {"robot_sim": 1},
     "tasker/state": {"robot_sim": 1, "panel": 1},
@@ -499,7 +500,7 @@ BIG_EVERY = 200
 POOL = 256
 """Distinct payloads per topic the flood cycles through (made before it, so it runs at the bus's pace)."""
 QUERY_WINDOW = 256
-"""Planner queries in flight at once (each ends with an error reply, or a timeout)."""
+"""Queries in flight at once, to the planner and the tasker's backlog together (each ends with an error reply, or a timeout)."""
 
 
 @dataclass(frozen=True)

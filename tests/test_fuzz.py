@@ -94,7 +94,9 @@ def test_a_short_real_run_finds_no_crash_and_no_uncounted_failure(tmp_path):
         assert row["sent"] == 400 and set(row["kinds"]) == set(fuzz.KINDS)
         for name, seen in row["listeners"].items():
             assert seen["counted"] == seen["expected"] == 400 * seen["subscriptions"], (row["topic"], name)
-    assert report["queries"] == {"sent": 400, "refused": 400}  # every malformed plan request got an error reply
+    asked = sum(t.query for t in fuzz.targets("cell0"))  # the planner's plans and the tasker's backlog
+    assert asked == 2
+    assert report["queries"] == {"sent": 400 * asked, "refused": 400 * asked}  # every malformed request got an error reply
     for s in report["services"]:
         assert s["alive"] and s["exit_codes"] == []
         assert s["rss_before_mib"] > 0 and s["rss_after_mib"] > 0
