@@ -31,6 +31,9 @@ ALL_SERVICES: tuple[str, ...] = (*SERVICES, *STANDS_IN_FOR, *EXTRAS)
 CLI = "cli"
 """The bus user of the command line (``handover status``, ``demo``, ``run``, its control): not a service,
 but one of the few that may steer the robot."""
+EXECUTIVE = "tasker"
+"""The service that supervises the arm: robot backends stop a running trajectory when its
+liveliness token ``alive/<EXECUTIVE>`` goes (shared.runtime.PeerGone)."""
 
 
 @dataclass(frozen=True)

@@ -34,10 +34,10 @@ from handover.frankysim import STILL_RAD_S, FrankySim, available
 from handover.launcher import endpoints, joining
 from handover.services.planner.core import Q_DROP
 from handover.shared import topics
-from handover.shared.bus import Bus, BusError
 from handover.shared.panda import FR3_Q_MAX, FR3_Q_MIN
 from handover.shared.settings import Settings
 from tests.conftest import free_port_block
+from tests.test_run import _join  # a session on the run's router, once the launcher has opened it
 
 LOOP = ("planner", "classifier", "franka", "tasker")
 FEED_S = 16.0
@@ -47,17 +47,6 @@ FEED_S = 16.0
 def _franky_sim_runs():
     why = available()
     assert why is None, f"franky-sim cannot run here: {why}"
-
-
-def _join(settings, name: str, timeout_s: float = 30.0):
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            return Bus(settings, name)
-        except BusError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
 
 
 def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monkeypatch):

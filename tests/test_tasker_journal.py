@@ -105,8 +105,17 @@ def test_a_refused_journal_is_set_aside_for_a_person_to_read(tmp_path):
     assert j.load() is None  # the next start finds nothing
 
 
-def _tasker(cell, port, journal, **env):
-    return start_service("tasker", cell, port, HANDOVER_TASKER__JOURNAL_FILE=str(journal), **env)
+def _tasker(cell, journal):
+    """A tasker process on ``journal``, joined to a test bus that collects its records on
+    ``trial`` and its heartbeats: (bus, records, status by service, process)."""
+    port = free_port()
+    bus = Bus(loopback_settings(listen=port, cell=cell), "test")
+    records, status = [], {}
+    bus.subscribe(topics.TRIAL, records.append)
+    bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s), service="tasker")
+    proc = start_service("tasker", cell, free_port(), HANDOVER_TASKER__JOURNAL_FILE=str(journal),
+                         HANDOVER_BUS__CONNECT=f'["tcp/127.0.0.1:{port}"]')
+    return bus, records, status, proc
 
 
 def test_a_restarted_tasker_publishes_the_dead_ones_trial_and_clears_the_journal(cell, tmp_path):
@@ -115,12 +124,7 @@ def test_a_restarted_tasker_publishes_the_dead_ones_trial_and_clears_the_journal
     journal = tmp_path / "tasker.trial.json"
     entry = open_trial(_trial(), 104.5, cell=cell, method="simple", scenario="present", started_ns=7_000_000_000, pid=4242)
     journal.write_text(entry.model_dump_json())
-    port = free_port()
-    bus = Bus(loopback_settings(listen=port, cell=cell), "test")
-    records, status = [], {}
-    bus.subscribe(topics.TRIAL, records.append)
-    bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s), service="tasker")
-    proc = _tasker(cell, free_port(), journal, HANDOVER_BUS__CONNECT=f'["tcp/127.0.0.1:{port}"]')
+    bus, records, status, proc = _tasker(cell, journal)
     try:
         assert wait_for(lambda: records, 30), "the dead tasker's trial was never published"
         time.sleep(0.5)
@@ -142,12 +146,7 @@ def test_a_restarted_tasker_publishes_the_dead_ones_trial_and_clears_the_journal
 def test_a_corrupt_journal_is_refused_and_the_tasker_runs_on(cell, tmp_path):
     journal = tmp_path / "tasker.trial.json"
     journal.write_text('{"version": 1, "trial_id": ')
-    port = free_port()
-    bus = Bus(loopback_settings(listen=port, cell=cell), "test")
-    records, status = [], {}
-    bus.subscribe(topics.TRIAL, records.append)
-    bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s), service="tasker")
-    proc = _tasker(cell, free_port(), journal, HANDOVER_BUS__CONNECT=f'["tcp/127.0.0.1:{port}"]')
+    bus, records, status, proc = _tasker(cell, journal)
     try:
         assert wait_for(lambda: "tasker" in status, 30)
         refused = status["tasker"].detail["journal_refused"]

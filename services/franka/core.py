@@ -51,6 +51,7 @@ from handover.shared.messages import RobotCommand, RobotState
 from handover.shared.motion import Ack, check_trajectory, latch_refusal, sample
 from handover.shared.panda import GRIPPER_FORCE_MAX, GRIPPER_SPEED_MAX, GRIPPER_WIDTH_MAX, GRIPPER_WIDTH_MIN, ROBOT_LIMITS, Limits
 from handover.shared.settings import FrankaSettings
+from handover.shared.topics import EXECUTIVE
 
 VELOCITY_MARGIN = 0.99
 """Velocity commands stay below this fraction of franky's velocity limit."""
@@ -226,9 +227,14 @@ class FrankaCore:
         watchdog stays for one that hangs with its session up)."""
         if self._executive_t is None or self.mode != "executing" or self._run is None or not self.connected:
             return []
-        self.counts["executive_gone_stops"] += 1
-        self.rejected_command_id, self.rejected_reason = self.last_command_id, \
-            "executive gone: its session ended (alive/tasker token deleted), trajectory stopped"
+        return self._unsupervised("executive_gone_stops",
+                                  f"executive gone: its session ended (alive/{EXECUTIVE} token deleted), trajectory stopped")
+
+    def _unsupervised(self, count: str, reason: str) -> list[Action]:
+        """Nobody watches the person any more (the watchdog, a vanished executive): a smooth stop,
+        counted under ``count`` and refused with ``reason``; what the robot must do."""
+        self.counts[count] += 1
+        self.rejected_command_id, self.rejected_reason = self.last_command_id, reason
         return self._begin_stop(estop=False)
 
     def reconnected(self, caps: Limits | None) -> None:
@@ -369,11 +375,9 @@ class FrankaCore:
             return []
         w = self.settings.watchdog_s
         if w > 0 and self._executive_t is not None and obs.wall - self._executive_t > w:
-            # the executive went silent mid-motion: nobody watches the person any more
-            self.counts["watchdog_stops"] += 1
-            self.rejected_command_id, self.rejected_reason = self.last_command_id, \
-                f"watchdog: no executive state for {obs.wall - self._executive_t:.2f} s, trajectory stopped"
-            return self._begin_stop(estop=False)
+            # the executive went silent mid-motion
+            return self._unsupervised("watchdog_stops",
+                                      f"watchdog: no executive state for {obs.wall - self._executive_t:.2f} s, trajectory stopped")
         return self._follow(obs, self._run)
 
     def _follow(self, obs: Observation, run: _Run) -> list[Action]:

@@ -43,7 +43,7 @@ def setup(ctx: ServiceContext):
     link = FrankyLink(cfg)
     commands = CommandInbox(ctx, QUEUE_DEPTH)
     executive = ctx.bus.latest(topics.TASKER_STATE)
-    gone = PeerGone(ctx, "tasker")  # the executive's liveliness token deleted: stop at once (robot_sim's rule)
+    gone = PeerGone(ctx, topics.EXECUTIVE)  # the executive's liveliness token deleted: stop at once (robot_sim's rule)
     ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
     clocks: deque[tuple[float, float]] = deque(maxlen=int(cfg.rate_hz * 2))
     """(wall, robot) clock pairs: a simulator on a busy machine runs slower than real time."""

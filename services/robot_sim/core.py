@@ -58,9 +58,7 @@ from handover.shared.panda import (
     tcp_pose,
 )
 from handover.shared.settings import RobotSimSettings
-
-EXECUTIVE = "tasker"
-"""The service whose liveliness token robot backends watch (:meth:`RobotSim.executive_gone`)."""
+from handover.shared.topics import EXECUTIVE
 
 TABLE_TOP = 0.0
 """panda_link0's z of the table top: where a released block lands."""
@@ -198,11 +196,16 @@ class RobotSim:
         spoken (as the watchdog): a robot driven without one (the CLI, a test) is left alone."""
         if self._executive_t is None or self.mode != "executing":
             return False
-        self.counts["executive_gone_stops"] += 1
-        self.rejected_command_id, self.rejected_reason = self.last_command_id, \
-            f"executive gone: its session ended (alive/{EXECUTIVE} token deleted), trajectory stopped"
-        self._begin_stop(latch=False)
+        self._unsupervised("executive_gone_stops",
+                           f"executive gone: its session ended (alive/{EXECUTIVE} token deleted), trajectory stopped")
         return True
+
+    def _unsupervised(self, count: str, reason: str) -> None:
+        """Nobody watches the person any more (the watchdog, a vanished executive): the running
+        trajectory stops where it is, smoothly, counted under ``count`` and refused with ``reason``."""
+        self.counts[count] += 1
+        self.rejected_command_id, self.rejected_reason = self.last_command_id, reason
+        self._begin_stop(latch=False)
 
     def step(self, dt: float) -> None:
         """Advance the simulation by ``dt`` seconds."""
@@ -211,12 +214,9 @@ class RobotSim:
         self.t += dt
         w = self.settings.watchdog_s
         if self.mode == "executing" and w > 0 and self._executive_t is not None and self.t - self._executive_t > w:
-            # the executive went silent mid-motion (killed, hung, cut off): nobody watches the
-            # person any more, so the arm stops where it is, smoothly, and says why
-            self.counts["watchdog_stops"] += 1
-            self.rejected_command_id, self.rejected_reason = self.last_command_id, \
-                f"watchdog: no executive state for {self.t - self._executive_t:.2f} s, trajectory stopped"
-            self._begin_stop(latch=False)
+            # the executive went silent mid-motion (killed, hung, cut off)
+            self._unsupervised("watchdog_stops",
+                               f"watchdog: no executive state for {self.t - self._executive_t:.2f} s, trajectory stopped")
         if self.mode == "executing":
             self._follow(dt)
         elif self.mode == "stopping":

@@ -36,7 +36,7 @@ import logging
 import time
 from collections import deque
 
-from handover.services.robot_sim.core import EXECUTIVE, RobotSim
+from handover.services.robot_sim.core import RobotSim
 from handover.shared import topics
 from handover.shared.runtime import CommandInbox, PeerGone, ServiceContext, paced, service_main, tick_rate
 
@@ -53,7 +53,7 @@ def setup(ctx: ServiceContext):
     commands = CommandInbox(ctx, QUEUE_DEPTH)
     truth = ctx.bus.latest(topics.TRUTH)
     executive = ctx.bus.latest(topics.TASKER_STATE)  # the watchdog's input: the executive's 10 Hz state
-    gone = PeerGone(ctx, EXECUTIVE)  # the fast path: the executive's liveliness token deleted
+    gone = PeerGone(ctx, topics.EXECUTIVE)  # the fast path: the executive's liveliness token deleted
     ticks: deque[float] = deque(maxlen=int(cfg.rate_hz * 2))
 
     def detail() -> dict:

@@ -43,7 +43,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from handover.services.tasker.trial import Trial
+from handover.services.tasker.trial import Trial, rate
 from handover.shared.messages import Method, TrialRecord
 
 log = logging.getLogger("handover.tasker")
@@ -107,9 +107,6 @@ def open_trial(trial: Trial, now: float, *, cell: str, method: str, scenario: st
 def cut_off_record(entry: OpenTrial, stamp_ns: int) -> TrialRecord:
     """The TrialRecord of a journaled trial whose tasker died: outcome ``interrupted``, its metrics
     as of the journal's last write (the same definitions as Trial.record)."""
-    def rate(k: int, n: int) -> float | None:
-        return k / n if n else None
-
     return TrialRecord(
         stamp_ns=stamp_ns, cell=entry.cell, trial_id=entry.trial_id, method=entry.method, scenario=entry.scenario,
         outcome=OUTCOME, planning_success_rate=rate(entry.plans_reached, entry.plans_followed),

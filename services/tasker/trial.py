@@ -29,6 +29,11 @@ from dataclasses import dataclass, field
 from handover.shared.messages import TrialRecord
 
 
+def rate(k: int, n: int) -> float | None:
+    """``k`` of ``n`` as a fraction, or None when nothing was tried (the paper's rates)."""
+    return k / n if n else None
+
+
 @dataclass
 class Trial:
     trial_id: str
@@ -84,9 +89,6 @@ class Trial:
     def record(self, now: float, outcome: str, stamp_ns: int, cell: str, method: str, scenario: str = "",
                object_position=None) -> TrialRecord:
         """The TrialRecord of this trial ending now with ``outcome``."""
-        def rate(k: int, n: int) -> float | None:
-            return k / n if n else None
-
         done = outcome == "success"
         return TrialRecord(
             stamp_ns=stamp_ns, cell=cell, trial_id=self.trial_id, method=method, scenario=scenario, outcome=outcome,
