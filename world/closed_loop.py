@@ -270,16 +270,34 @@ def _gripper_spheres() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return centres, np.array([s.slide for s in shapes]), np.array([s.radius for s in shapes])
 
 
-def gripper_reach(T_tcp: np.ndarray, width: float, skin: HandSkin) -> tuple[np.ndarray, np.ndarray]:
+def skin_bound(skin: HandSkin) -> tuple[np.ndarray, float]:
+    """A sphere (centre, radius) holding every capsule and sphere of ``skin``: a capsule lies
+    within its radius of its segment, and a segment within the farther of its two ends."""
+    ends = np.concatenate([skin.a, skin.b, skin.sphere_c])
+    c = ends.mean(axis=0)
+    caps = np.maximum(np.linalg.norm(skin.a - c, axis=1), np.linalg.norm(skin.b - c, axis=1)) + skin.r
+    spheres = np.linalg.norm(skin.sphere_c - c, axis=1) + skin.sphere_r
+    return c, float(np.concatenate([caps, spheres]).max())
+
+
+def gripper_reach(T_tcp: np.ndarray, width: float, skin: HandSkin,
+                  bound: tuple[np.ndarray, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the skin's capsules and spheres that some gripper shape's bounding sphere
     reaches (within ``CONTACT_MARGIN_M``), the gripper at ``T_tcp`` with the fingers ``width``
     apart (base frame, as ``skin``).
 
     Why: only these can touch the gripper, so ``gripper_min_distance`` over them alone is <= 0
     exactly when it is over the whole skin, and building coal shapes for the rest (the exact
-    test's main cost) is saved; most ticks none is reached and there is no exact test at all."""
+    test's main cost) is saved; most ticks none is reached and there is no exact test at all.
+
+    ``bound``: :func:`skin_bound` of ``skin``. When every gripper sphere is farther than
+    ``CONTACT_MARGIN_M`` (plus 1 um for rounding) from that one sphere, none can reach a
+    capsule or a sphere inside it, so the answer (none) is given without the per-capsule
+    distances: the same answer, for the gripper passing near the hand without touching it."""
     c0, slide, radii = _gripper_spheres()
     c = (c0 + width * slide) @ T_tcp[:3, :3].T + T_tcp[:3, 3]
+    if bound is not None and (np.linalg.norm(c - bound[0], axis=1) - radii).min() > bound[1] + CONTACT_MARGIN_M + 1e-6:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     reach = radii[:, None] + CONTACT_MARGIN_M
     caps = (point_segment_distances(c, skin.a, skin.b) - skin.r <= reach).any(axis=0)
     spheres = (np.linalg.norm(c[:, None] - skin.sphere_c[None], axis=2) - skin.sphere_r <= reach).any(axis=0)
@@ -308,8 +326,29 @@ def _coal_transform(R: np.ndarray, p: np.ndarray) -> coal.Transform3s:
     return coal.Transform3s(np.ascontiguousarray(R), np.ascontiguousarray(p))
 
 
+def robot_spheres(robot: Primitives, T_tcp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The broad phase's spheres of the robot (centres, radii): each link capsule, the whole
+    gripper (``GRIPPER_CENTRE``, ``GRIPPER_BOUND_M``), each box. A function of the arm's pose
+    alone, so :class:`ClosedLoopWorld` keeps them with its memo of the arm's primitives."""
+    centre = T_tcp[:3, :3] @ GRIPPER_CENTRE + T_tcp[:3, 3]
+    r_c = np.concatenate([0.5 * (robot.cap_a + robot.cap_b), centre[None], robot.box_c])
+    r_r = np.concatenate([0.5 * np.linalg.norm(robot.cap_b - robot.cap_a, axis=1) + robot.cap_r, [GRIPPER_BOUND_M],
+                          np.linalg.norm(robot.box_h, axis=1)])
+    return r_c, r_r
+
+
+def person_spheres(person: Primitives) -> tuple[np.ndarray, np.ndarray]:
+    """The broad phase's spheres of the person (centres, radii): each capsule, each
+    ellipsoid. A function of the scene alone, so :class:`ClosedLoopWorld` makes them once per
+    scene (the robot is tested against one scene twice a tick)."""
+    p_c = np.concatenate([0.5 * (person.cap_a + person.cap_b), person.ell_c])
+    p_r = np.concatenate([0.5 * np.linalg.norm(person.cap_b - person.cap_a, axis=1) + person.cap_r, person.ell_r.max(axis=1)])
+    return p_c, p_r
+
+
 def robot_person_touches(robot: Primitives, T_tcp: np.ndarray, width: float, person: Primitives,
-                         cap_parts: tuple[str, ...], ell_parts: tuple[str, ...], skip: str) -> set[tuple[str, str]]:
+                         cap_parts: tuple[str, ...], ell_parts: tuple[str, ...], skip: str,
+                         spheres: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None) -> set[tuple[str, str]]:
     """The (robot link, body part) pairs in contact now (distance <= 0).
 
     ``robot``: the arm as :func:`handover.world.robot.robot_primitives` draws it (link
@@ -322,15 +361,15 @@ def robot_person_touches(robot: Primitives, T_tcp: np.ndarray, width: float, per
     One broad phase of bounding spheres (each link capsule, the whole gripper, each box; each
     person capsule and ellipsoid) picks the pairs that can touch; most calls it finds none and
     the call ends there. Then link-capsule pairs are exact in numpy, the gripper's meshes go to
-    ``gripper_min_distance`` per body part, and pairs with an ellipsoid to coal."""
+    ``gripper_min_distance`` per body part, and pairs with an ellipsoid to coal.
+
+    ``spheres``: :func:`robot_spheres` then :func:`person_spheres` of these very shapes, when
+    the caller keeps them (the same arrays this computes without them)."""
     out: set[tuple[str, str]] = set()
     nl, nc = len(robot.cap_r), len(person.cap_r)
-    centre = T_tcp[:3, :3] @ GRIPPER_CENTRE + T_tcp[:3, 3]
-    r_c = np.concatenate([0.5 * (robot.cap_a + robot.cap_b), centre[None], robot.box_c])
-    r_r = np.concatenate([0.5 * np.linalg.norm(robot.cap_b - robot.cap_a, axis=1) + robot.cap_r, [GRIPPER_BOUND_M],
-                          np.linalg.norm(robot.box_h, axis=1)])
-    p_c = np.concatenate([0.5 * (person.cap_a + person.cap_b), person.ell_c])
-    p_r = np.concatenate([0.5 * np.linalg.norm(person.cap_b - person.cap_a, axis=1) + person.cap_r, person.ell_r.max(axis=1)])
+    if spheres is None:
+        spheres = (*robot_spheres(robot, T_tcp), *person_spheres(person))
+    r_c, r_r, p_c, p_r = spheres
     near = np.linalg.norm(r_c[:, None] - p_c[None], axis=2) <= r_r[:, None] + p_r[None] + CONTACT_MARGIN_M
     if not near.any():
         return out
@@ -411,7 +450,11 @@ class ClosedLoopWorld:
         self.dropped_at: float | None = None
         """When a block the robot let go of reached the table."""
         self._touching: set[tuple[str, str]] = set()
-        self._arm_memo: tuple[np.ndarray, float, Primitives] | None = None
+        self._arm_memo: tuple[np.ndarray, float, Primitives, tuple[np.ndarray, np.ndarray]] | None = None
+        """(q, width, the arm's primitives, their broad-phase spheres) of the last contact test;
+        :meth:`update` takes the primitives from here when the tick's arm is the same."""
+        self._person_memo = None
+        """(scene count, the person's shapes, their part names, their broad-phase spheres)."""
         self._in_contact = False
         self._contact_key = None
         self._scene_count = 0
@@ -521,7 +564,11 @@ class ClosedLoopWorld:
         if robot is not None:
             q, width = np.asarray(robot.q, dtype=float), float(robot.gripper_width)
             if self._robot_prims is None or width != self.robot_width or not np.array_equal(q, self.robot_q):
-                self._robot_prims = robot_primitives(q, width)  # most ticks the arm stands still
+                # most ticks the arm stands still; when it moved, the last contact test (the
+                # tick's last robot step) has usually drawn it at this very pose already
+                memo = self._arm_memo
+                same = memo is not None and memo[1] == width and np.array_equal(memo[0], q)
+                self._robot_prims = memo[2] if same else robot_primitives(q, width)
             self.robot_q, self.robot_width = q, width
             T_tcp = self._tcp(q)
             if self.block_state == "hand" and robot.object_attached:
@@ -568,8 +615,8 @@ class ClosedLoopWorld:
         touching = False
         centre = T_tcp[:3, :3] @ GRIPPER_CENTRE + T_tcp[:3, 3]
         if np.linalg.norm(centre - self.scene.hand_position(self.side)) < CONTACT_RANGE_M:
-            skin = self._skin()
-            near, near_s = gripper_reach(T_tcp, float(width), skin)
+            skin, bound = self._skin()
+            near, near_s = gripper_reach(T_tcp, float(width), skin, bound)
             if len(near) or len(near_s):
                 capsules = [(skin.a[i], skin.b[i], float(skin.r[i])) for i in near]
                 spheres = [(skin.sphere_c[i], float(skin.sphere_r[i])) for i in near_s]
@@ -591,9 +638,15 @@ class ClosedLoopWorld:
         touch is counted once and recorded, until it lets go."""
         memo = self._arm_memo
         if memo is None or memo[1] != width or not np.array_equal(memo[0], q):
-            memo = self._arm_memo = (q.copy(), width, robot_primitives(q, width))
-        person, cap_parts, ell_parts = self.scene.person_parts()
-        now = robot_person_touches(memo[2], T_tcp, width, person, cap_parts, ell_parts, f"{self.side} hand")
+            prims = robot_primitives(q, width)
+            memo = self._arm_memo = (q.copy(), width, prims, robot_spheres(prims, T_tcp))
+        pm = self._person_memo
+        if pm is None or pm[0] != self._scene_count:
+            person, cap_parts, ell_parts = self.scene.person_parts()
+            pm = self._person_memo = (self._scene_count, person, cap_parts, ell_parts, person_spheres(person))
+        _, person, cap_parts, ell_parts, p_spheres = pm
+        now = robot_person_touches(memo[2], T_tcp, width, person, cap_parts, ell_parts, f"{self.side} hand",
+                                   (*memo[3], *p_spheres))
         for link, part in sorted(now - self._touching):
             self.arm_contacts += 1
             self.touches.append(Touch(t, link, part))
@@ -609,11 +662,13 @@ class ClosedLoopWorld:
             self._tcp_memo = (q.copy(), T)
         return self._tcp_memo[1]
 
-    def _skin(self):
-        """The hand's skin in the current scene, made once per scene (contacts test it often)."""
+    def _skin(self) -> tuple[HandSkin, tuple[np.ndarray, float]]:
+        """The hand's skin in the current scene and its :func:`skin_bound`, made once per scene
+        (contacts test it often)."""
         if self._skin_cache is None or self._skin_cache[0] != self._scene_count:
-            self._skin_cache = (self._scene_count, self.scene.hand_skin(self.side))
-        return self._skin_cache[1]
+            skin = self.scene.hand_skin(self.side)
+            self._skin_cache = (self._scene_count, skin, skin_bound(skin))
+        return self._skin_cache[1], self._skin_cache[2]
 
     # -- what the sensors and the truth say -------------------------------------------------------
 

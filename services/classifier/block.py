@@ -147,6 +147,26 @@ def _ransac_plane(P: np.ndarray, rng: np.random.Generator, tol: float, iters: in
     return n, float(d), inl
 
 
+def _sorted_percentile(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (its default linear method) of a sorted float64 array, bit for
+    bit: the same virtual index ``(n - 1) * q / 100``, the same neighbours and numpy's own
+    two-sided interpolation (``_lerp``: from the upper neighbour when the weight is >= 0.5).
+
+    Why: ``_range`` runs 2-3 times per fitted block on an array it has just sorted, and
+    np.percentile's generic path (a copy, a partition, index bookkeeping) cost more than the
+    rest of ``_range``; here it is two reads and a multiply-add. tests/test_bench_speed.py
+    holds it to np.percentile on thousands of arrays."""
+    n = len(x)
+    v = (n - 1) * (q / 100.0)
+    if v >= n - 1:
+        return float(x[-1])
+    i = math.floor(v)
+    g = v - i
+    a, b = float(x[i]), float(x[i + 1])
+    d = b - a
+    return b - d * (1.0 - g) if g >= 0.5 else a + d * g
+
+
 def _range(x: np.ndarray, longest: float = BLOCK_RANGE[1], gap: float = GAP, cut: list | None = None) -> tuple[float, float]:
     """The extent of one face's points along an axis: the 2-98 percentile range of the run of
     points around their median with no gap wider than ``gap`` (a finger beyond a gap is not
@@ -158,13 +178,14 @@ def _range(x: np.ndarray, longest: float = BLOCK_RANGE[1], gap: float = GAP, cut
     lo_i = int(np.flatnonzero(steps[:m])[-1] + 1) if steps[:m].any() else 0
     hi_i = int(m + np.flatnonzero(steps[m:])[0]) if steps[m:].any() else len(x) - 1
     run = x[lo_i:hi_i + 1]
-    lo, hi = np.percentile(run, PCT)
+    lo, hi = _sorted_percentile(run, PCT[0]), _sorted_percentile(run, PCT[1])
     pad = (hi - lo) * ((100.0 / (PCT[1] - PCT[0])) - 1.0) / 2.0
     lo, hi = float(lo - pad), float(hi + pad)
     if hi - lo > longest:
         if cut is not None:
             cut.append(True)
-        med = float(np.median(run))
+        n = len(run)
+        med = float(run[n // 2]) if n % 2 else (float(run[n // 2 - 1]) + float(run[n // 2])) / 2.0  # np.median's
         lo, hi = max(lo, med - longest / 2.0), min(hi, med + longest / 2.0)
         if hi - lo > longest:
             lo, hi = med - longest / 2.0, med + longest / 2.0
