@@ -59,7 +59,7 @@ from handover.services.planner.core import Q_DROP, Planner
 from handover.services.robot_sim.core import RobotSim
 from handover.services.tasker.core import Executive, Observation, PlanReply, Seen
 from handover.shared.cpu import one_blas_thread
-from handover.shared.messages import PlanRequest, RobotCommand, TrialRecord
+from handover.shared.messages import PlanRequest, RobotCommand, TaskerState, TrialRecord
 from handover.shared.panda import tcp_pose
 from handover.shared.settings import Settings
 from handover.world.closed_loop import ClosedLoopWorld
@@ -186,9 +186,10 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = DEFAULT_OPTION
             frames += 1
         obs.robot, obs.truth = Seen(state, t), Seen(truth, t)
         obs.plan_replies, replies = replies, []
-        robot.executive_alive()  # the executive ticks (its TaskerState would reach the robot's watchdog)
         for msg in execu.tick(obs, t):
-            if isinstance(msg, RobotCommand):
+            if isinstance(msg, TaskerState):  # reaches the robot's watchdog, with the speed limit near the person
+                robot.executive_alive(msg.speed_limit)
+            elif isinstance(msg, RobotCommand):
                 robot.command(msg)
             elif isinstance(msg, PlanRequest):
                 p0 = time.perf_counter()
@@ -219,7 +220,8 @@ def run_trial(job: Job, engines: Engines, options: BenchOptions = DEFAULT_OPTION
     wall = time.perf_counter() - wall0
     return result_row(job, record, world, t_end, wall, options, goal, {
         "frames": frames, "classify_wall_s": round(classify_s, 3), "plans": len(plan_s),
-        "plan_wall_s": round(sum(plan_s), 3), "ticks": k, "contact_operators": contact_ops})
+        "plan_wall_s": round(sum(plan_s), 3), "ticks": k, "contact_operators": contact_ops,
+        "slowed_s": round(robot.slowed_s, 2)})
 
 
 def result_row(job: Job, record: TrialRecord | None, world: ClosedLoopWorld, sim_s: float, wall_s: float,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -37,6 +38,8 @@ def bench(
     distributed: Annotated[bool, typer.Option("--distributed", help="Run the trials through the real processes over Zenoh "
                                                                    "(world_sim, classifier, planner, tasker, robot_sim) in real time.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object (the tables and the run's figures).")] = False,
+    speed_limit: Annotated[bool, typer.Option(help="Slow the gripper near the person's hands (tasker.speed_limit); "
+                                                   "--no-speed-limit measures what the limit costs in trial time.")] = True,
 ) -> None:
     """Closed-loop handover trials: the simulated person presents a block and reacts to the robot.
 
@@ -48,6 +51,8 @@ def bench(
     from handover import bench_report as report
     from handover.world.closed_loop import CONDITIONS
 
+    if not speed_limit:  # through the environment, so that every worker and every deployed service sees it
+        os.environ["HANDOVER_TASKER__SPEED_LIMIT"] = "false"
     methods = _choice(method, b.METHODS, "method")
     conditions = _choice(scenario, CONDITIONS, "scenario")
     options = b.BenchOptions(camera_hz=camera_hz, max_trial_s=max_trial)
@@ -68,6 +73,11 @@ def bench(
     else:
         result = b.run_bench(methods, conditions, trials, seed, workers, options, progress=progress)
     bar.close()
+    from handover.shared.settings import Settings
+
+    result["meta"]["speed_limit"] = Settings().tasker.speed_limit
+    slowed = [r["slowed_s"] for r in result["rows"] if r.get("slowed_s") is not None]
+    result["meta"]["slowed_s_mean"] = round(sum(slowed) / len(slowed), 2) if slowed else None
     files = report.write(out, result["rows"], result["meta"])
     t = report.tables(result["rows"])
     if as_json:
@@ -78,4 +88,9 @@ def bench(
     m = result["meta"]
     console.print(f"{len(result['rows'])} trials, {m['simulated_s']:.0f} s simulated in {m['wall_s']:.0f} s wall: "
                   f"{m['realtime_factor']}x real time ({m.get('per_worker_realtime_factor')}x per worker)")
+    if m["speed_limit"]:
+        console.print(f"speed limit near the person: on; the arm ran slowed {m['slowed_s_mean']} s per trial on average "
+                      "(--no-speed-limit measures the trials without it)")
+    else:
+        console.print("speed limit near the person: off (--no-speed-limit)")
     console.print(f"files in {out}: " + ", ".join(Path(p).name for p in files.values()))

@@ -395,6 +395,11 @@ class RobotState(Message):
     error: str = Field(
         default="", description="the robot's own last error in its words (a Franka reflex, a lost connection; empty: none)"
     )
+    speed_scale: float = Field(
+        default=1.0, ge=0, le=1,
+        description="how fast the running trajectory plays against its plan (1: as planned; less: the executive's speed limit "
+        "near the person, TaskerState.speed_limit, slows it); 1 when idle",
+    )
 
 
 RobotCommandKind = Literal["trajectory", "gripper", "stop"]
@@ -429,6 +434,32 @@ class RobotCommand(Message):
 # Executive, operator, trials, health
 
 
+class SpeedLimit(Model):
+    """How fast the gripper may move near the person: speed and separation monitoring in the
+    spirit of ISO/TS 15066 (the robot slows as the separation shrinks), drawn by the executive
+    from what perception sees and carried out by every robot backend along the trajectory it
+    runs (handover.shared.motion.SpeedWarp).
+
+    The cap on the gripper's speed is ``near_speed_m_s`` where the TCP is within ``near_m`` of
+    one of ``points`` (the perceived hands), rises linearly to ``far_speed_m_s`` at ``far_m``,
+    and there is none beyond. The backend reads the cap at every sample of the plan ahead, so
+    the arm slows before it comes near, not after."""
+
+    points: list[Vec3] = Field(max_length=8, description="the person's hands, panda_link0 (m)")
+    near_m: float = Field(gt=0, le=2.0)
+    far_m: float = Field(gt=0, le=3.0)
+    near_speed_m_s: float = Field(gt=0, le=3.0)
+    far_speed_m_s: float = Field(gt=0, le=3.0)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.far_m <= self.near_m:
+            raise ValueError(f"far_m ({self.far_m}) must exceed near_m ({self.near_m})")
+        if self.far_speed_m_s < self.near_speed_m_s:
+            raise ValueError(f"far_speed_m_s ({self.far_speed_m_s}) must be at least near_speed_m_s ({self.near_speed_m_s})")
+        return self
+
+
 class TaskerState(Message):
     tick: int = Field(ge=0)
     operator: str
@@ -441,6 +472,9 @@ class TaskerState(Message):
     running: bool = Field(default=True, description="false after stop, until start")
     note: str = Field(default="", description="what the operator is doing or waiting for")
     advice: str = Field(default="", description="what the person could do to make the handover possible (empty: nothing)")
+    speed_limit: SpeedLimit | None = Field(
+        default=None, description="how fast the gripper may move near the person's hands (null: no limit); robot backends honour it"
+    )
 
 
 ControlAction = Literal["start", "pause", "resume", "stop", "estop", "reset", "set_method"]

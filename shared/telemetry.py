@@ -511,6 +511,7 @@ class Telemetry:
             if joint.name in values:
                 self._sink.log("robot/joint_transforms", joint.compute_transform(values[joint.name], clamp=True))
         self._sink.log("metrics/robot/gripper_width_m", rr.Scalars([state.gripper_width]))
+        self._sink.log("metrics/robot/speed_scale", rr.Scalars([state.speed_scale]))  # < 1: slowed near a hand
 
     def operator(self, state: TaskerState) -> None:
         """The executive's operator, one log line per change (with the predicates that hold), and

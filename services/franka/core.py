@@ -28,6 +28,10 @@ The gripper
   fingers stop no more than ``grasp_epsilon_m`` inside the commanded width or anywhere wider up
   to where they started (the executive closes to the block's width less a margin, so the block
   stops them wider than commanded). ``gripper_holding`` is the gripper's own grasp result.
+Near the person
+  the plan runs on robot_sim's slowed clock (handover.shared.motion.SpeedWarp, the executive's
+  ``TaskerState.speed_limit``): the reference and the feed-forward velocity are the plan's at
+  the warped time, the velocity times the scale; ``RobotState.speed_scale`` reports it.
 Stops
   ``stop`` decelerates the arm at the dynamics factor; ``estop`` at franky's maximum dynamics,
   stops a moving gripper too (as soon as libfranka lets the stop through: link.py), and latches: every command but a stop with ``reset`` is refused until
@@ -47,8 +51,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from handover.shared.messages import RobotCommand, RobotState
-from handover.shared.motion import Ack, check_trajectory, latch_refusal, sample
+from handover.shared.messages import RobotCommand, RobotState, SpeedLimit
+from handover.shared.motion import Ack, SpeedWarp, check_trajectory, latch_refusal, sample
 from handover.shared.panda import GRIPPER_FORCE_MAX, GRIPPER_SPEED_MAX, GRIPPER_WIDTH_MAX, GRIPPER_WIDTH_MIN, ROBOT_LIMITS, Limits
 from handover.shared.settings import FrankaSettings
 from handover.shared.topics import EXECUTIVE
@@ -143,6 +147,8 @@ class _Run:
     velocities: np.ndarray
     t0: float
     """Robot time the first velocity went out."""
+    warp: SpeedWarp
+    """The plan's clock: slower than the robot's under the speed limit near the person."""
     phase: str = "track"
     """track: streaming velocities; settle: the last one running out; final: landing on the end."""
     ended_at: float = 0.0
@@ -150,6 +156,8 @@ class _Run:
     err_sq: float = 0.0
     err_n: int = 0
     final_sent: int = 0
+    clock: float = 0.0
+    """Robot time the plan's clock was last advanced to."""
 
     @property
     def duration(self) -> float:
@@ -200,6 +208,8 @@ class FrankaCore:
         self.need_recover = False
         self.tracking = Tracking()
         self._executive_t: float | None = None
+        self._limit: SpeedLimit | None = None
+        """The executive's latest speed limit near the person (None: none)."""
         self.counts = _empty_counts()
 
     # -- limits ---------------------------------------------------------------------------------
@@ -216,9 +226,14 @@ class FrankaCore:
     def observe(self, obs: Observation) -> None:
         self.obs = obs
 
-    def executive_alive(self, wall: float) -> None:
-        """The executive spoke (its TaskerState arrived): the watchdog starts over."""
+    def executive_alive(self, wall: float, speed_limit: SpeedLimit | None = None) -> None:
+        """The executive spoke (its TaskerState arrived): the watchdog starts over, and its speed
+        limit near the person holds from now on, the running trajectory's included (robot_sim's
+        rule: handover.shared.motion.SpeedWarp)."""
         self._executive_t = wall
+        self._limit = speed_limit
+        if self._run is not None:
+            self._run.warp.limit(speed_limit)
 
     def executive_gone(self) -> list[Action]:
         """The executive's session ended (its ``alive/tasker`` token was deleted): a running
@@ -302,7 +317,8 @@ class FrankaCore:
             traj = cmd.trajectory
             self.counts["trajectories"] += 1
             self._run = _Run(cmd.command_id, traj.trajectory_id, np.asarray(traj.times, dtype=float),
-                             np.asarray(traj.positions, dtype=float), np.asarray(traj.velocities, dtype=float), t0=self.obs.t)
+                             np.asarray(traj.positions, dtype=float), np.asarray(traj.velocities, dtype=float), t0=self.obs.t,
+                             warp=SpeedWarp.of(traj, self._limit), clock=self.obs.t)
             self._trajectory_id, self._progress = traj.trajectory_id, 0.0
             self.mode = "executing"
             actions: list[Action] = [Recover()] if self.need_recover else []
@@ -382,12 +398,15 @@ class FrankaCore:
 
     def _follow(self, obs: Observation, run: _Run) -> list[Action]:
         s = self.settings
-        tau = obs.t - run.t0
         if run.phase == "track":
+            tau = run.warp.advance(max(0.0, obs.t - run.clock))
+            run.clock = obs.t
             if tau < run.duration:
                 t = float(run.times[0]) + tau
+                k = run.warp.scale
                 p_ref, _ = sample(run.times, run.positions, run.velocities, t)
-                _, v_ff = sample(run.times, run.positions, run.velocities, t + s.track_lead_s)
+                _, v_ff = sample(run.times, run.positions, run.velocities, t + s.track_lead_s * k)
+                v_ff = v_ff * k
                 lag = p_ref - obs.q
                 err = float(np.abs(lag).max())
                 run.err_max, run.err_sq, run.err_n = max(run.err_max, err), run.err_sq + float(np.mean(lag ** 2)), run.err_n + 1
@@ -440,4 +459,5 @@ class FrankaCore:
             mode=self.mode, trajectory_id=self._trajectory_id, trajectory_progress=float(np.clip(self._progress, 0.0, 1.0)),
             last_command_id=self.last_command_id, rejected_command_id=self.rejected_command_id,
             rejected_reason=self.rejected_reason, error=self.error,
+            speed_scale=float(np.clip(self._run.warp.scale, 0.0, 1.0)) if self._run is not None else 1.0,
         )

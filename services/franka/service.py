@@ -133,8 +133,9 @@ def setup(ctx: ServiceContext):
                 log.warning("refused %s %s: %s", cmd.kind, cmd.command_id, ack.reason)
             elif link.connected:
                 carry_out(actions)
-        if executive.take(timeout=0) is not None:
-            core.executive_alive(now)
+        said = executive.take(timeout=0)
+        if said is not None:
+            core.executive_alive(now, said.speed_limit)
         if gone.take() and link.connected:
             stop = core.executive_gone()
             if stop:

@@ -20,6 +20,11 @@ The arm
   trajectories at 10 ms, and is not reported in ``dq``). A Hermite cubic through the same samples overshoots ruckig's
   bang-bang acceleration by up to 1.5x at each switch, and a quadratic per segment makes the
   velocity jump at every sample.
+Near the person
+  the trajectory plays on a slowed clock (handover.shared.motion.SpeedWarp): the executive's
+  speed limit (``TaskerState.speed_limit``, passed to :meth:`RobotSim.executive_alive`) caps
+  the gripper's speed by its distance to the perceived hands, at every sample of the plan
+  ahead; the arm stays on the planned path and ``RobotState.speed_scale`` says how much slower.
 A stop
   decelerates all joints together along the current direction of motion, the slowest-to-stop
   joint at ``stop_decel_fraction`` of its A_MAX, so every joint is within its limit and they
@@ -46,8 +51,8 @@ import math
 import numpy as np
 
 from handover.shared.geometry import quat_matrix
-from handover.shared.messages import RobotCommand, RobotState, Trajectory, Truth
-from handover.shared.motion import AT_REST, LIMIT_EPS, Ack, check_trajectory, latch_refusal  # noqa: F401  (re-exported)
+from handover.shared.messages import RobotCommand, RobotState, SpeedLimit, Trajectory, Truth
+from handover.shared.motion import AT_REST, LIMIT_EPS, Ack, SpeedWarp, check_trajectory, latch_refusal  # noqa: F401  (re-exported)
 from handover.shared.panda import (
     A_MAX,
     GRIPPER_WIDTH_MAX,
@@ -70,6 +75,8 @@ def _extent(R: np.ndarray, size: np.ndarray) -> np.ndarray:
     return np.abs(R) @ size
 
 
+SLOWED = 0.999
+"""A trajectory playing below this fraction of its planned speed counts as slowed (``slowed_s``)."""
 START_NOTICE = ("started fresh: at rest where it starts, gripper open, holding nothing; no trajectory, grasp or e-stop "
                 "of an earlier robot process survives")
 """What a new robot says in ``RobotState.error`` until it accepts its first command. The launcher
@@ -95,7 +102,10 @@ class RobotSim:
         self._held_width = 0.0
         self.holding = False
         self._traj: Trajectory | None = None
-        self._traj_t = 0.0
+        self._warp: SpeedWarp | None = None
+        """The running trajectory's clock (slower than planned under the speed limit)."""
+        self._limit: SpeedLimit | None = None
+        """The executive's latest speed limit near the person (None: none)."""
         self._traj_id = ""
         self._progress = 0.0
         self._decel: np.ndarray | None = None
@@ -115,6 +125,8 @@ class RobotSim:
         self._attached_size: np.ndarray | None = None
         """Its full extents along its own axes while attached."""
         self.object_position: np.ndarray | None = None
+        self.slowed_s = 0.0
+        """Seconds the arm ran slower than planned under the speed limit near the person."""
         self.counts = {"accepted": 0, "refused": 0, "trajectories": 0, "stops": 0, "grasps_held": 0, "closed_empty": 0,
                        "watchdog_stops": 0, "executive_gone_stops": 0}
 
@@ -144,7 +156,8 @@ class RobotSim:
                 self._begin_stop(latch=cmd.estop)
         elif cmd.kind == "trajectory":
             self.counts["trajectories"] += 1
-            self._traj, self._traj_t, self._traj_id, self._progress = cmd.trajectory, 0.0, cmd.trajectory.trajectory_id, 0.0
+            self._traj, self._traj_id, self._progress = cmd.trajectory, cmd.trajectory.trajectory_id, 0.0
+            self._warp = SpeedWarp.of(cmd.trajectory, self._limit)
             self.mode = "executing"
         else:
             self._grip_target = float(np.clip(cmd.gripper_width, GRIPPER_WIDTH_MIN, GRIPPER_WIDTH_MAX))
@@ -164,7 +177,7 @@ class RobotSim:
         return None
 
     def _begin_stop(self, latch: bool) -> None:
-        self._traj = None
+        self._traj = self._warp = None
         if latch:
             self._latched = True
             self._grip_target = self.width  # an estop freezes the fingers too; a stop is the arm's
@@ -180,9 +193,14 @@ class RobotSim:
 
     # -- time -----------------------------------------------------------------------------------
 
-    def executive_alive(self) -> None:
-        """The executive spoke (its TaskerState arrived): the watchdog starts over."""
+    def executive_alive(self, speed_limit: SpeedLimit | None = None) -> None:
+        """The executive spoke (its TaskerState arrived): the watchdog starts over, and its speed
+        limit near the person (``TaskerState.speed_limit``) holds from now on, the running
+        trajectory's included (see handover.shared.motion.SpeedWarp)."""
         self._executive_t = self.t
+        self._limit = speed_limit
+        if self._warp is not None:
+            self._warp.limit(speed_limit)
 
     def executive_gone(self) -> bool:
         """The executive's session ended (its liveliness token ``alive/tasker`` was deleted: the
@@ -218,6 +236,8 @@ class RobotSim:
             self._unsupervised("watchdog_stops",
                                f"watchdog: no executive state for {self.t - self._executive_t:.2f} s, trajectory stopped")
         if self.mode == "executing":
+            if self._warp.scale < SLOWED:
+                self.slowed_s += dt
             self._follow(dt)
         elif self.mode == "stopping":
             self._decelerate(dt)
@@ -228,13 +248,12 @@ class RobotSim:
     def _follow(self, dt: float) -> None:
         traj = self._traj
         t = np.asarray(traj.times)
-        self._traj_t += dt
-        tt = self._traj_t + float(t[0])
+        tt = self._warp.advance(dt) + float(t[0])
         if tt >= t[-1] or len(t) == 1:
             self.q = np.array(traj.positions[-1], dtype=float)
             self.dq[:] = 0.0
             self._progress = 1.0
-            self._traj = None
+            self._traj = self._warp = None
             self.mode = "idle"
             return
         k = int(np.searchsorted(t, tt, side="right") - 1)
@@ -245,7 +264,7 @@ class RobotSim:
         u = tau / h
         miss = p1 - p0 - 0.5 * h * (v0 + v1)  # what integrating the linear velocity misses of p1
         self.q = np.clip(p0 + v0 * tau + 0.5 * (v1 - v0) * tau * u + miss * u, Q_MIN, Q_MAX)
-        self.dq = v0 + (v1 - v0) * u
+        self.dq = (v0 + (v1 - v0) * u) * self._warp.scale
         self._progress = min(1.0, (tt - float(t[0])) / max(float(t[-1] - t[0]), 1e-9))
 
     def _decelerate(self, dt: float) -> None:
@@ -339,6 +358,7 @@ class RobotSim:
             gripper_width=float(np.clip(self.width, GRIPPER_WIDTH_MIN, GRIPPER_WIDTH_MAX)),
             gripper_moving=self.gripper_moving, gripper_holding=self.holding, mode=self.mode,
             trajectory_id=self._traj_id, trajectory_progress=float(np.clip(self._progress, 0.0, 1.0)),
+            speed_scale=float(np.clip(self._warp.scale, 0.0, 1.0)) if self._warp is not None else 1.0,
             last_command_id=self.last_command_id, rejected_command_id=self.rejected_command_id,
             rejected_reason=self.rejected_reason, error=self.notice,
             object_position=None if self.object_position is None else tuple(float(v) for v in self.object_position),

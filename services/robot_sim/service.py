@@ -75,8 +75,9 @@ def setup(ctx: ServiceContext):
             seen = truth.take(timeout=0)
             if seen is not None:
                 sim.observe_truth(seen)
-            if executive.take(timeout=0) is not None:
-                sim.executive_alive()
+            said = executive.take(timeout=0)
+            if said is not None:
+                sim.executive_alive(said.speed_limit)
             if gone.take() and sim.executive_gone():
                 log.warning("the executive's session ended mid-trajectory: stopping the arm")
             now = time.monotonic()

@@ -52,6 +52,7 @@ from handover.shared.messages import (
     PlanResult,
     RobotCommand,
     RobotState,
+    SpeedLimit,
     TaskerState,
     Trajectory,
     Truth,
@@ -281,7 +282,7 @@ class Executive:
             stamp_ns=self._stamp(), cell=self.cell, tick=self.tick_count, operator=name, logical_state=dict(self.state),
             method=self.method, paused=self.paused, trial_id=self.trial.trial_id if self.trial else "",
             goal=self.goal.candidate if self.goal is not None else None, estopped=self.estopped, running=self.running,
-            note=self.note[:200], advice=(self.advice or "")[:200]))
+            note=self.note[:200], advice=(self.advice or "")[:200], speed_limit=self.speed_limit()))
         return self._out
 
     def _select_and_run(self) -> str:
@@ -640,6 +641,24 @@ class Executive:
         p = self.T_tcp[:3, 3]
         return any(tr.position is not None and np.linalg.norm(tr.position - p) < self.s.too_close_m
                    for tr in self.perception.tracks.values())
+
+    def speed_limit(self) -> SpeedLimit | None:
+        """How fast the gripper may move near the person now (TaskerState.speed_limit; None: no
+        limit, or no hand seen): the hands perception vouches for, the nearest to the TCP first
+        (a SpeedLimit holds eight), and the ramp of ``speed_*``. The robot backends read the cap
+        along the plan ahead (handover.shared.motion.SpeedWarp), so they slow before the gripper
+        comes near. Why hands: they are what the gripper comes for, and the nearest part of the
+        person to it; a blind executive stops every motion toward the person anyway."""
+        s = self.s
+        if not s.speed_limit:
+            return None
+        hands = [p for p in self.perception.hands(self.obs.camera) if np.isfinite(p).all()]
+        if not hands:
+            return None
+        if self.T_tcp is not None:
+            hands.sort(key=lambda p: float(np.linalg.norm(p - self.T_tcp[:3, 3])))
+        return SpeedLimit(points=[tuple(float(v) for v in p) for p in hands[:8]], near_m=s.speed_near_m, far_m=s.speed_far_m,
+                          near_speed_m_s=s.speed_near_m_s, far_speed_m_s=s.speed_far_m_s)
 
     def perception_fresh(self) -> bool:
         """Some estimate arrived recently (the classifier is alive, even if it sees no hand)."""

@@ -102,6 +102,7 @@ function renderRobot(s) {
     ["q (rad)", r.q.map((x) => fmt(x)).join(" ")],
     ["gripper", `${fmt(r.gripper_width * 1000, 1)} mm` + (r.gripper_holding ? " holding" : "") + (r.gripper_moving ? " moving" : "")],
     ["trajectory", r.trajectory_id ? `${r.trajectory_id} ${pct(r.trajectory_progress)}` : "-"],
+    ["speed", r.speed_scale < 1 ? `${pct(r.speed_scale)} of the plan's (near a hand)` : "as planned"],
     ["last command", r.last_command_id || "-"],
     ["refused", r.rejected_command_id ? `${r.rejected_command_id}: ${r.rejected_reason}` : "-"],
   ] : [];
