@@ -34,10 +34,15 @@ def train(
     limit: Annotated[Optional[int], typer.Option(help="Use a random subset of this many crops (quick runs).")] = None,
 ) -> None:
     """Train PointNet++ on hand crops; validate on subjects never seen in training (needs the `train` extra)."""
+    from handover.services.classifier.training.train import SplitError
     from handover.services.classifier.training.train import train as run
 
     _need(data, "dataset directory")
-    summary = run(data, out, epochs, batch_size, lr, seed, val_subject, threads, limit, log=lines(stderr()))
+    try:
+        summary = run(data, out, epochs, batch_size, lr, seed, val_subject, threads, limit, log=lines(stderr()))
+    except SplitError as exc:  # one subject, or a held-out subject it lacks: one line, no traceback
+        stderr().print(f"[red]error:[/] {data}: {exc}", highlight=False)
+        raise typer.Exit(2) from None
     stderr().print(f"best validation accuracy {summary['best_val_acc']:.4f}; checkpoints and curves in {out}")
     print(json.dumps(summary))
 

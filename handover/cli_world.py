@@ -1,4 +1,4 @@
-"""``handover world ...``: datasets, recorded feeds and pictures from the simulated world."""
+"""``handover world ...``: datasets (simulated, or cut from labelled recordings), recorded feeds and pictures from the simulated world."""
 
 from __future__ import annotations
 
@@ -15,22 +15,91 @@ app = typer.Typer(help="The simulated world: hands holding blocks, a simulated A
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 
 
+FEEDS_HELP = ("A recorded feed (MCAP or rosbag2 folder) to cut crops from instead of the simulated world; repeat it for more. "
+              "FILE=CLASS labels the whole recording with one grasp (the paper's protocol).")
+
+
 @app.command()
 def dataset(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option(help="Directory for the shards and manifest.json.")],
     subjects: Annotated[int, typer.Option(min=1, help="Subjects 0..N-1 of the population (one fixed draw each).")] = 8,
     per_class: Annotated[int, typer.Option(min=1, help="Crops per subject, hand and class.")] = 100,
-    seed: Annotated[int, typer.Option(help="Population and sampling seed: the same seed gives the same bytes.")] = 0,
+    seed: Annotated[int, typer.Option(help="Population and sampling seed: the same seed gives the same bytes "
+                                           "(--from-feeds: the crops' resampling seed; default the classifier's, HANDOVER_CLASSIFIER__SEED).")] = 0,
     first_subject: Annotated[int, typer.Option(min=0, help="Start at this subject index (held-out test subjects).")] = 0,
     points: Annotated[int, typer.Option(min=16, help="Points per crop.")] = 512,
     workers: Annotated[int, typer.Option(min=1)] = 2,
+    from_feeds: Annotated[Optional[list[str]], typer.Option("--from-feeds", metavar="FILE[=CLASS]", help=FEEDS_HELP)] = None,
+    label: Annotated[Optional[list[str]], typer.Option(metavar="CLASS", help="--from-feeds: the grasp each recording shows, "
+                                                       "once for all or once per feed in order (default: the recording's /handover/truth).")] = None,
+    side: Annotated[Optional[list[str]], typer.Option(metavar="left|right", help="--from-feeds: the hand that shows it, once for all or per feed "
+                                                      "(default: the truth's hands, else the side in the recording's metadata).")] = None,
+    subject: Annotated[Optional[list[str]], typer.Option(metavar="NAME", help="--from-feeds: who shows it, once for all or per feed "
+                                                         "(default: the truth's subject, else the file's name); `classifier train` holds out the last.")] = None,
 ) -> None:
-    """Labelled hand crops, cut around the tracked hand exactly as the classifier cuts them at run time."""
+    """Labelled hand crops, cut around the tracked hand exactly as the classifier cuts them at run time:
+    from the simulated world, or with --from-feeds from labelled recordings (one grasp per file, as in the paper)."""
+    if from_feeds:
+        return _dataset_from_feeds(ctx, out, from_feeds, label or [], side or [], subject or [], points, seed)
+    for name, opt in (("label", "--label"), ("side", "--side"), ("subject", "--subject")):
+        if ctx.params.get(name):
+            raise typer.BadParameter(f"{opt} applies to --from-feeds only", param_hint=opt)
     from handover.world.dataset import make_dataset
 
     ids = list(range(first_subject, first_subject + subjects))
     s = make_dataset(out, subjects=ids, per_class=per_class, seed=seed, n_points=points, workers=workers, progress=True)
     stderr().print(f"{s['samples']} crops in {s['shards']} shards at {s['samples_per_s']:.0f} samples/s -> {out}")
+    print(json.dumps(s))
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether option ``name`` was given on the command line (not its default). By the source's
+    name: typer vendors its own click, with its own enum."""
+    source = ctx.get_parameter_source(name)
+    return source is not None and source.name == "COMMANDLINE"
+
+
+def _dataset_from_feeds(ctx: typer.Context, out: Path, feeds: list[str], labels: list[str], sides: list[str], subjects: list[str], points: int, seed: int) -> None:
+    """``world dataset --from-feeds``: the shell around :func:`handover.services.classifier.training.feed_dataset.dataset_from_feeds`
+    (options, progress bar, one-line refusals, the summary)."""
+    from rich.markup import escape
+    from tqdm import tqdm
+
+    from handover.shared.feed import FeedError
+    from handover.services.classifier.training.feed_dataset import FeedDatasetError, dataset_from_feeds, parse_sources
+
+    for name in ("subjects", "per_class", "first_subject", "workers"):
+        if _given(ctx, name):
+            opt = "--" + name.replace("_", "-")
+            raise typer.BadParameter(f"{opt} is for the simulated world; --from-feeds takes the recordings' own frames", param_hint=opt)
+    bars: list[tqdm] = []  # made at the first frame cut: every feed is verified by then, and a refusal shows no bar
+
+    def progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, unit="frame", desc="feed crops"))
+        bars[0].update(done - bars[0].n)
+
+    try:
+        given_seed = seed if _given(ctx, "seed") else None  # else the classifier's own (HANDOVER_CLASSIFIER__SEED)
+        s = dataset_from_feeds(parse_sources(feeds, labels, sides, subjects), out, n_points=points, seed=given_seed, progress=progress)
+    except (FeedError, FeedDatasetError) as exc:
+        stderr().print(f"[red]error:[/] {escape(str(exc))}", highlight=False)
+        raise typer.Exit(2) from None
+    finally:
+        for bar in bars:
+            bar.close()
+    err = stderr()
+    for f in s["feeds"]:
+        why = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in f["skipped_by_reason"].items())
+        labels_ = ", ".join(f"{k} {v}" for k, v in f["counts"].items()) or "none"
+        err.print(f"{f['file']}: {f['crops']} crops ({labels_}; labels {'given' if f['labels'] == 'given' else 'from the truth'}), "
+                  f"{f['skipped']} skipped{f' ({why})' if why else ''}", highlight=False, markup=False)
+    err.print(f"{s['samples']} crops of {len(s['subjects'])} subject(s) in {s['shards']} shards, {s['skipped']} hands skipped -> {out}",
+              highlight=False, markup=False)
+    if len(s["subjects"]) < 2:
+        err.print("note: one subject: enough for `classifier eval`, but `classifier train` holds one out for validation and needs two "
+                  "(--subject names who shows each feed)", highlight=False, markup=False)
     print(json.dumps(s))
 
 

@@ -76,14 +76,18 @@ def augment(xyz: np.ndarray, rng: np.random.Generator, radius: float) -> np.ndar
     return out.astype(np.float32)
 
 
+class SplitError(ValueError):
+    """The dataset cannot be split into training and held-out subjects (the CLI says why in one line)."""
+
+
 def split_by_subject(subjects: np.ndarray, val_subjects: list[int] | None) -> tuple[np.ndarray, np.ndarray, list[int]]:
     ids = sorted(int(s) for s in np.unique(subjects))
     if len(ids) < 2:
-        raise ValueError(f"need at least 2 subjects to hold one out, the dataset has {ids}")
+        raise SplitError(f"need at least 2 subjects to hold one out, the dataset has {ids}")
     val = val_subjects if val_subjects else [ids[-1]]
     missing = set(val) - set(ids)
     if missing:
-        raise ValueError(f"validation subjects {sorted(missing)} are not in the dataset (it has {ids})")
+        raise SplitError(f"validation subjects {sorted(missing)} are not in the dataset (it has {ids})")
     is_val = np.isin(subjects, val)
     return np.flatnonzero(~is_val), np.flatnonzero(is_val), val
 
