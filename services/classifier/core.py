@@ -27,8 +27,8 @@ from handover.services.classifier.features import gravity_aligned, network_input
 from handover.services.classifier.model import GraspModel, entropy, softmax
 from handover.shared.body import HAND_JOINTS, wrist_frame
 from handover.shared.geometry import matrix_pose, pose_matrix
-from handover.shared.handcrop import crop_hand, lens_coefficients
-from handover.shared.messages import BodyFrame, CameraInfo, DepthFrame, GraspEstimate
+from handover.shared.handcrop import HandCrop, crop_hand, lens_coefficients
+from handover.shared.messages import Body, BodyFrame, CameraInfo, DepthFrame, GraspEstimate
 from handover.shared.seeding import derived_rng
 from handover.shared.settings import ClassifierSettings
 from handover.shared.taxonomy import (
@@ -58,6 +58,45 @@ class _Filter:
         return self.value
 
 
+@dataclass(frozen=True)
+class HandCut:
+    """One tracked hand of a body, cut as the classifier cuts it: the crop, or why not."""
+
+    body: Body
+    side: str
+    crop: HandCrop | None
+    """None: the tracker's confidence in the hand is under ``min_confidence`` (no crop made)."""
+    status: str
+    """``ok``, ``low_confidence``, or the crop's own refusal (``out_of_range``, ``too_few_points``)."""
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.crop is not None and self.crop.ok
+
+
+def cut_hands(depth: DepthFrame, body: BodyFrame, info: CameraInfo, seed: int, min_confidence: int,
+              radius: float, n_points: int) -> list[HandCut]:
+    """Every hand of every body in ``body``, in the classifier's order (body by body, left then
+    right), cut by the run-time crop through the camera's lens with this frame's own draws
+    (``derived_rng(seed, depth stamp)``). The one place a crop is cut: the classifier and the
+    datasets cut from recordings (training/feed_dataset.py) both call it, so a crop cut for
+    training is the very crop the running classifier takes from that frame, draw for draw."""
+    rng = derived_rng(seed, depth.stamp_ns)  # this frame's draws, whatever came before
+    lens = lens_coefficients(info.distortion_model, info.distortion)  # None for a pinhole: the crop as ever
+    out: list[HandCut] = []
+    for b in body.bodies:
+        for side in SIDES:
+            conf = int(b.confidence[HAND_JOINTS[side][1]])
+            if conf < min_confidence:
+                out.append(HandCut(b, side, None, "low_confidence", f"tracker confidence {conf} < {min_confidence}"))
+                continue
+            hand_cam = b.positions[HAND_JOINTS[side][1]].astype(np.float64)
+            crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, radius, n_points, rng, lens=lens)
+            out.append(HandCut(b, side, crop, "ok" if crop.ok else crop.status, "" if crop.ok else crop.reason))
+    return out
+
+
 @dataclass
 class Classifier:
     """Classifies the hands in a depth frame (see the module docstring)."""
@@ -80,33 +119,24 @@ class Classifier:
         if body is None or not body.bodies:
             return [GraspEstimate(**base, side=s, status="no_hand", reason="the body tracker sees no body") for s in SIDES]
 
-        rng = derived_rng(self.settings.seed, depth.stamp_ns)  # this frame's draws, whatever came before
-        lens = lens_coefficients(info.distortion_model, info.distortion)  # None for a pinhole: the crop as ever
         out: list[GraspEstimate | None] = []
         pending: list[tuple[int, dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         # (slot in out, fields, cloud, T_base_wrist, crop points in the camera frame, T_cam_wrist)
-        for b in body.bodies:
-            for side in SIDES:
-                hand_j = HAND_JOINTS[side][1]
-                fields = dict(base, body_id=b.body_id, side=side)
-                conf = int(b.confidence[hand_j])
-                if conf < self.settings.min_confidence:
-                    out.append(GraspEstimate(**fields, status="low_confidence", reason=f"tracker confidence {conf} < {self.settings.min_confidence}"))
-                    continue
-                hand_cam = b.positions[hand_j].astype(np.float64)
-                crop = crop_hand(depth.depth, info.fx, info.fy, info.cx, info.cy, hand_cam, self.radius, self.n_points, rng, lens=lens)
-                if not crop.ok:
-                    out.append(GraspEstimate(**fields, status=crop.status, reason=crop.reason, n_points=crop.n_valid))
-                    continue
-                key = (b.body_id, side)
-                filt = self._filters.setdefault(key, _Filter(self.settings.smoothing, self.settings.reset_distance_m))
-                hand_base = filt.update(R @ hand_cam + T_base_cam[:3, 3])
-                T_cam_wrist = wrist_frame(b.positions, b.orientations, side)
-                T_base_wrist = T_base_cam @ T_cam_wrist
-                fields.update(n_points=crop.n_valid, hand_position=tuple(float(v) for v in hand_base), hand_pose=matrix_pose(T_base_wrist))
-                out.append(None)
-                pending.append((len(out) - 1, fields, gravity_aligned(crop.sample, R), T_base_wrist,
-                                crop.points + crop.center, T_cam_wrist))
+        for cut in cut_hands(depth, body, info, self.settings.seed, self.settings.min_confidence, self.radius, self.n_points):
+            b, side, crop = cut.body, cut.side, cut.crop
+            fields = dict(base, body_id=b.body_id, side=side)
+            if not cut.ok:
+                extra = {} if crop is None else {"n_points": crop.n_valid}
+                out.append(GraspEstimate(**fields, status=cut.status, reason=cut.reason, **extra))
+                continue
+            filt = self._filters.setdefault((b.body_id, side), _Filter(self.settings.smoothing, self.settings.reset_distance_m))
+            hand_base = filt.update(R @ b.positions[HAND_JOINTS[side][1]].astype(np.float64) + T_base_cam[:3, 3])
+            T_cam_wrist = wrist_frame(b.positions, b.orientations, side)
+            T_base_wrist = T_base_cam @ T_cam_wrist
+            fields.update(n_points=crop.n_valid, hand_position=tuple(float(v) for v in hand_base), hand_pose=matrix_pose(T_base_wrist))
+            out.append(None)
+            pending.append((len(out) - 1, fields, gravity_aligned(crop.sample, R), T_base_wrist,
+                            crop.points + crop.center, T_cam_wrist))
 
         if pending:
             logits = self.model.logits(network_inputs(np.stack([p[2] for p in pending])))

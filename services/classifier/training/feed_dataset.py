@@ -13,16 +13,12 @@ writes), beside ``evaluate.evaluate_feed``, which scores the running core on the
 is not the simulated world (``handover.world``): a recording may come from a real Kinect. The
 deployed service never imports it, and it needs no torch.
 
-How a crop is cut. As the classifier core does it (``handover.services.classifier.core``,
-``Classifier.classify``), with the same calls in the same order: the hand's tracker confidence
-against the classifier's ``min_confidence`` setting, the HAND joint of
-``handover.shared.body.HAND_JOINTS`` as the centre, the camera's lens from
-:func:`handover.shared.handcrop.lens_coefficients`, then :func:`handover.shared.handcrop.crop_hand`
-with the frame's own resampling generator (``derived_rng(seed, depth stamp)``, the core's). The
-core does its cut inside ``classify``, together with the network, and hands back no points, so
-this module calls what it calls; no cutting code lives here. The camera's extrinsics go into the
-sample too (``R_base_camera``), as the synthetic dataset's do, so training rotates the crop into
-the base's axes exactly as the service does.
+How a crop is cut. By the classifier core's own :func:`handover.services.classifier.core.cut_hands`
+(the tracker's confidence against ``min_confidence``, the HAND joint as the centre, the camera's
+lens, the frame's own resampling draws), over every hand of the frame in the core's order, so a
+crop here is the crop the running classifier takes from the same frame, draw for draw. The
+camera's extrinsics go into the sample too (``R_base_camera``), as the synthetic dataset's do,
+so training rotates the crop into the base's axes exactly as the service does.
 
 The label of a hand. A label given for the file (the paper's protocol: one grasp per recording)
 wins; else the recording's ``/handover/truth`` names each held hand and its class, frame by
@@ -64,9 +60,9 @@ import numpy as np
 from handover.shared.body import HAND_JOINTS
 from handover.shared.feed import TRUTH_TOPIC, FeedReader, open_feed
 from handover.shared.geometry import pose_matrix
-from handover.shared.handcrop import CROP_RADIUS, N_POINTS, crop_hand, lens_coefficients
+from handover.services.classifier.core import cut_hands
+from handover.shared.handcrop import CROP_RADIUS, N_POINTS
 from handover.shared.messages import BodyFrame
-from handover.shared.seeding import derived_rng
 from handover.shared.settings import Settings
 from handover.shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES
 from handover.world.dataset import COLUMNS, FORMAT, SHARD_SIZE, VERSION, _write_shard
@@ -205,8 +201,7 @@ def _cut_feed(src: FeedSource, reader: FeedReader, how: str, side: str | None, s
             continue
         T = pose_matrix(f.info.base_from_camera)
         R, t = T[:3, :3], T[:3, 3]
-        lens = lens_coefficients(f.info.distortion_model, f.info.distortion)  # as the core: None for a pinhole
-        rng = derived_rng(seed, f.depth.stamp_ns)  # the core's draws for this frame
+        cuts = None  # the classifier's own cut of every hand in the frame, made once, when a hand needs it
         name = src.subject or (truth.subject if truth is not None and truth.subject else None) or src.path.stem
         for hand_side, label, th in hands:
             if f.body is None or not f.body.bodies:
@@ -217,15 +212,13 @@ def _cut_feed(src: FeedSource, reader: FeedReader, how: str, side: str | None, s
             if body is None:
                 skipped["several_bodies"] += 1
                 continue
-            j = HAND_JOINTS[hand_side][1]
-            if int(body.confidence[j]) < min_confidence:
-                skipped["low_confidence"] += 1
+            if cuts is None:
+                cuts = cut_hands(f.depth, f.body, f.info, seed, min_confidence, CROP_RADIUS, n_points)
+            cut = next(c for c in cuts if c.body is body and c.side == hand_side)
+            if not cut.ok:
+                skipped[cut.status] += 1
                 continue
-            hc = body.positions[j].astype(np.float64)
-            crop = crop_hand(f.depth.depth, f.info.fx, f.info.fy, f.info.cx, f.info.cy, hc, CROP_RADIUS, n_points, rng, lens=lens)
-            if not crop.ok:
-                skipped[crop.status] += 1
-                continue
+            crop, hc = cut.crop, body.positions[HAND_JOINTS[hand_side][1]].astype(np.float64)
             if th is not None and th.label != label:
                 disagree += 1
             if name not in names:
