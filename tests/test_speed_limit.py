@@ -16,7 +16,7 @@ from pydantic import ValidationError
 
 from handover.services.planner.timing import parameterize
 from handover.services.robot_sim.core import RobotSim
-from handover.shared.messages import RobotCommand, SpeedLimit, TaskerState
+from handover.shared.messages import RobotCommand, SpeedLimit
 from handover.shared.motion import GRIPPER_RADIUS_M, SPEED_RATE, SpeedWarp, closing_speeds, sample
 from handover.shared.panda import Q_HOME, tcp_jacobian, tcp_pose
 from handover.shared.settings import TaskerSettings

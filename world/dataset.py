@@ -198,6 +198,14 @@ def _write_shard(out: Path, index: int, rows: list[dict]) -> dict:
     return {"file": name, "count": len(rows), "sha256": sha}
 
 
+def manifest_head(n_points: int, depth_mode: str, seed) -> dict:
+    """What every dataset's manifest.json begins with, generated or cut from recordings
+    (services/classifier/training/feed_dataset.py): the format and its version, the classes in
+    the classifier's order, the crop's size and radius, the depth mode and the seed."""
+    return {"format": FORMAT, "version": VERSION, "classes": list(GRASP_CLASSES), "n_points": n_points,
+            "crop_radius": CROP_RADIUS, "depth_mode": depth_mode, "seed": seed}
+
+
 def make_dataset(
     out_dir,
     subjects: int | list[int] = 8,
@@ -264,13 +272,7 @@ def make_dataset(
             pool.join()
     seconds = time.perf_counter() - t0
     manifest = {
-        "format": FORMAT,
-        "version": VERSION,
-        "classes": list(GRASP_CLASSES),
-        "n_points": n_points,
-        "crop_radius": CROP_RADIUS,
-        "depth_mode": mode,
-        "seed": seed,
+        **manifest_head(n_points, mode, seed),
         "per_class": per_class,
         "views_per_take": views_per_take,
         "subjects": [asdict(subject(seed, s)) for s in subj_ids],

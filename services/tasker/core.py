@@ -461,7 +461,6 @@ class Executive:
             p = self.T_tcp[:3, 3]
             close = any(np.linalg.norm(h - p) < s.too_close_m for h in hands.hands(self.obs.camera))
         g = self.goal
-        r = self.robot
         valid = (g is not None and not g.spoiled and g.trajectory is not None and self._moved(g.object_position) <= s.goal_tolerance_m)
         region = g is not None and self.T_tcp is not None and self.in_approach_region(g)
         return {

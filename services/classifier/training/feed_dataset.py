@@ -65,7 +65,7 @@ from handover.shared.handcrop import CROP_RADIUS, N_POINTS
 from handover.shared.messages import BodyFrame
 from handover.shared.settings import Settings
 from handover.shared.taxonomy import GRASP_CLASSES, HOLDING_CLASSES
-from handover.world.dataset import COLUMNS, FORMAT, SHARD_SIZE, VERSION, _write_shard
+from handover.world.dataset import COLUMNS, SHARD_SIZE, _write_shard, manifest_head
 from handover.world.hand import SIDES  # the format's side index: 0 left, 1 right
 
 SKIP_REASONS = ("no_camera_info", "no_truth", "no_body", "several_bodies", "low_confidence", "out_of_range", "too_few_points")
@@ -327,13 +327,7 @@ def dataset_from_feeds(
     counts = {c: sum(f["counts"].get(c, 0) for f in feeds) for c in GRASP_CLASSES}
     modes = sorted({f["depth_mode"] for f in feeds})
     manifest = {
-        "format": FORMAT,
-        "version": VERSION,
-        "classes": list(GRASP_CLASSES),
-        "n_points": n_points,
-        "crop_radius": CROP_RADIUS,
-        "depth_mode": ",".join(modes),
-        "seed": seed,
+        **manifest_head(n_points, ",".join(modes), seed),
         "min_confidence": min_confidence,
         "source": "feeds",
         "feeds": feeds,
