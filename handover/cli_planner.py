@@ -39,7 +39,7 @@ def bench(
         "--sphere-kernel", help="The sphere model's checks: numba (compiled; the default where numba imports) or "
                                 "numpy (the reference).")] = None,
 ) -> None:
-    """Handover scenes (goals + RRT-Connect to the standoff; targets p50 <= 50 ms, p95 <= 200 ms), or with --mbm
+    """Handover scenes (goals + RRT-Connect to the standoff; targets p50 <= 10 ms, p95 <= 50 ms), or with --mbm
     every MoveIt problem pair (target >= 99 % solved within 1 s)."""
     from handover.services.planner import bench as b
 

@@ -17,7 +17,7 @@ progress bar and return one JSON-able dict. Times are wall-clock on one thread.
 - ``run_handover``: ``n`` generated handover scenes (handover.services.planner.handover_scenes), the
   five holding classes in turn, each a full grasp PlanRequest through ``Planner.plan``:
   feasible goals + approach + RRT-Connect to the standoff + time parameterization; p50/p95/
-  max of the planning time and the success rate. The targets are p50 <= 50 ms, p95 <= 200 ms.
+  max of the planning time and the success rate. The targets are issue 20's: p50 <= 10 ms, p95 <= 50 ms.
 - ``collision_rate``: CollisionScene.collides per second on random in-limit configurations
   against one handover scene, overall and on the collision-free ones (no early exit), and the
   sphere model's states per second on the same states in batches of 64.
@@ -293,7 +293,7 @@ def _run_handover(n, seed, budget_s, progress, settings, compare_naive) -> dict:
         planner.plan(handover_request(np.random.default_rng(seed + 10**6), "pinch-side"))  # warm-up (imports, caches)
         rrt.warm_fast()  # the sphere model's own caches (fitted spheres, kinematics) and compiled kernel
         times, result = _handover_pass(planner, n, seed, budget_s, progress, 0, total)
-    out = {"fast_model": True, "n": n, "seed": seed, "budget_s": budget_s, **result, "targets": {"p50_ms": 50, "p95_ms": 200}}
+    out = {"fast_model": True, "n": n, "seed": seed, "budget_s": budget_s, **result, "targets": {"p50_ms": 10, "p95_ms": 50}}
     if compare_naive:
         naive_planner = Planner(settings or PlannerSettings(seed=seed))
         with rrt.use_fast(False):

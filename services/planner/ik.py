@@ -7,6 +7,11 @@ bounded near singularities; each step is also clipped to ``MAX_STEP`` rad so the
 never leaps across the joint space, and the joints are clamped to ``[Q_MIN, Q_MAX]`` after
 every step, so a returned solution is always inside the limits.
 
+Compiled. The loop runs in services.planner.kinematics (numba), the same arithmetic without the
+bindings' per-call cost (about 25 us an iteration through pinocchio's Python API, 1-2 us
+compiled: IK was a third of a grasp request's time, issue 20). ``IKSolver(compiled=False)``
+runs pinocchio's own functions instead, the reference the tests compare the compiled loop with.
+
 Seeds: the caller's seeds in order (the current configuration first, so the answer stays close
 to where the arm is), then random in-limit configurations from a seeded generator
 (deterministic). A solution may be rejected by the caller's ``accept(q)`` (collision,
@@ -45,6 +50,7 @@ LIMIT_MARGIN = 1e-4
 SHOULDER = np.array([0.0, 0.0, 0.333])
 """Joint 2's axis in panda_link0: the centre of the arm's reachable sphere."""
 
+_RANGE = Q_MAX - Q_MIN
 _LO = Q_MIN + LIMIT_MARGIN
 _HI = Q_MAX - LIMIT_MARGIN
 
@@ -85,13 +91,19 @@ class IKResult:
 class IKSolver:
     """Damped least-squares IK for the TCP. Owns its pinocchio data: one per thread."""
 
-    def __init__(self, n_seeds: int = 6, seed: int = 0):
+    def __init__(self, n_seeds: int = 6, seed: int = 0, compiled: bool = True):
         panda = load_panda()
         self._model = panda.model
         self._data = panda.model.createData()
         self._frame = panda.tcp_frame
         self.n_seeds = n_seeds
         self._rng = np.random.default_rng(seed)
+        self.compiled = compiled
+        if compiled:  # imported here: importing the planner must not load numba (tests/test_sphere_kernel.py)
+            from handover.services.planner import kinematics
+
+            kinematics.warm()  # compile (or load from numba's cache) now, not inside a request's budget
+            self._first_converged, self._chain = kinematics.first_converged, kinematics.chain()
 
     def reseed(self, seed: int) -> None:
         """Restart the random seeds' generator (the planner does per request: shared/seeding.py)."""
@@ -146,19 +158,61 @@ class IKSolver:
         solution or a reason to refuse it. Never raises for an unreachable target: the result
         says why."""
         T = np.asarray(target, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"IK target must be a finite 4x4 transform, got shape {T.shape}")
-        dist = float(np.linalg.norm(T[:3, 3] - SHOULDER))
+        dx, dy, dz = T[0, 3] - SHOULDER[0], T[1, 3] - SHOULDER[1], T[2, 3] - SHOULDER[2]
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
         if dist > REACH:
             return IKResult(False, reason=f"out of reach: target {dist:.3f} m from the shoulder, the arm reaches {REACH:.3f} m")
-        se3 = pin.SE3(T[:3, :3], T[:3, 3])
-        starts = [np.asarray(s, dtype=float) for s in seeds]
+        n_given = len(seeds)
         if n_random is None:
-            n_random = max(1, self.n_seeds - len(starts))
-        starts += list(self._rng.uniform(Q_MIN, Q_MAX, size=(n_random, 7)))
+            n_random = max(1, self.n_seeds - n_given)
+        starts = np.empty((n_given + n_random, 7))
+        for i, s in enumerate(seeds):
+            starts[i] = s
+        if n_random:  # Generator.uniform(Q_MIN, Q_MAX) bit for bit, without its ~8 us of argument handling
+            np.multiply(_RANGE, self._rng.random((n_random, 7)), out=starts[n_given:])
+            starts[n_given:] += Q_MIN
         result = IKResult(False)
+        if self.compiled:
+            self._solve_compiled(np.ascontiguousarray(T), starts, accept, max_iters, result)
+        else:
+            self._solve_reference(pin.SE3(T[:3, :3], T[:3, 3]), starts, accept, max_iters, result)
+        if result.ok:
+            return result
+        if result.rejected:
+            result.reason = f"{len(result.rejected)} solution(s) found, all refused: {result.rejected[0]}"
+        else:
+            result.reason = (
+                f"did not converge from {len(starts)} seeds (joint limits or orientation): best residual "
+                f"{result.position_error * 1000:.1f} mm, {math.degrees(result.rotation_error):.1f} deg"
+            )
+        return result
+
+    def _solve_compiled(self, T: np.ndarray, starts: np.ndarray, accept, max_iters: int, result: IKResult) -> None:
+        """The seeds in order, compiled: kinematics.first_converged runs the seeds up to the next
+        converged one in one call, and only that one goes to ``accept``."""
+        begin, n = 0, len(starts)
+        while begin < n:
+            i, q, ep, er, spent, best_p, best_r = self._first_converged(
+                T, starts, begin, max_iters, _LO, _HI, POS_TOL, ROT_TOL, DAMPING, MAX_STEP, STALL_ITERS, *self._chain)
+            result.iterations += spent
+            if best_p + best_r < result.position_error + result.rotation_error:
+                result.position_error, result.rotation_error = best_p, best_r
+            if i >= n:
+                return
+            why = accept(q) if accept is not None else None
+            if why is None:
+                result.ok, result.q = True, q
+                result.position_error, result.rotation_error = ep, er
+                return
+            result.rejected.append(why)
+            begin = i + 1
+
+    def _solve_reference(self, target: pin.SE3, starts: np.ndarray, accept, max_iters: int, result: IKResult) -> None:
+        """The seeds in order through pinocchio's own functions (``_converge``)."""
         for q0 in starts:
-            q, ep, er, it = self._converge(se3, q0, max_iters)
+            q, ep, er, it = self._converge(target, q0, max_iters)
             result.iterations += it
             if ep + er < result.position_error + result.rotation_error:
                 result.position_error, result.rotation_error = ep, er
@@ -168,13 +222,5 @@ class IKSolver:
             if why is None:
                 result.ok, result.q = True, q
                 result.position_error, result.rotation_error = ep, er
-                return result
+                return
             result.rejected.append(why)
-        if result.rejected:
-            result.reason = f"{len(result.rejected)} solution(s) found, all refused: {result.rejected[0]}"
-        else:
-            result.reason = (
-                f"did not converge from {len(starts)} seeds (joint limits or orientation): best residual "
-                f"{result.position_error * 1000:.1f} mm, {math.degrees(result.rotation_error):.1f} deg"
-            )
-        return result

@@ -115,12 +115,21 @@ def segment_free(scene: CollisionScene, qa, qb, resolution_m: float = DEFAULT_RE
     n = max(1, math.ceil(sweep_bound(qa, qb) / resolution_m))
     if n == 1:
         return True
-    d = qb - qa
     collides = scene.checker(width)
-    for k in _bisection_order(n):
-        if collides(qa + (k / n) * d):
+    # every state at once, qa + (k / n) (qb - qa) bit for bit, then checked one by one in
+    # that order: the per-state numpy arithmetic was a fifth of the check's own cost (issue 20)
+    for q in qa + _bisection_fractions(n)[:, None] * (qb - qa):
+        if collides(q):
             return False
     return True
+
+
+@functools.lru_cache(maxsize=4096)
+def _bisection_fractions(n: int) -> np.ndarray:
+    """k / n for the interior points of an n-step segment, in _bisection_order (read-only)."""
+    out = np.array(_bisection_order(n), dtype=float) / n
+    out.setflags(write=False)
+    return out
 
 
 @functools.lru_cache(maxsize=4096)

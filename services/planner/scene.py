@@ -11,15 +11,19 @@ names mean something to the planner:
 - ``table`` and every other name (hand, forearm, body...): plain obstacles.
 
 Every obstacle but the block is grown by ``padding_m`` (tracking noise of the body tracker and
-the calibration error of the camera). Three :class:`handover.shared.panda.CollisionScene` objects serve
-a request, each built when first needed (a few milliseconds each): ``full`` (everything: the
-path to the standoff, the drop, joint goals), ``grasp`` (everything but the block: the grasp
-pose and the approach) and ``sight`` (only the camera-to-block sight line, without self pairs:
-the occlusion test).
+the calibration error of the camera). Three collision scenes serve a request, each built
+when first needed: ``full`` (everything: the path to the standoff, the drop, joint goals),
+``grasp`` (everything but the block: the grasp pose and the approach) and ``sight`` (only the
+camera-to-block sight line, without self pairs: the occlusion test). Since issue 20 they share
+one set of coal shapes (SceneOfShapes), and ``grasp`` is ``full`` with the block switched off
+for each of its checks (SceneWithout) rather than a second scene: the scenes and gripper checks
+of a grasp request cost about 2 ms to build and free, where they cost 4.6 (CPU time on a
+loaded 2-core machine).
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from dataclasses import dataclass, field
@@ -27,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import coal
+import pinocchio as pin
 
 from handover.shared.geometry import pose_matrix
 from handover.shared.messages import Box, Capsule, Cylinder, Obstacle, Sphere
@@ -59,10 +64,21 @@ class Primitives:
 class GripperCheck:
     """The gripper alone (hand and fingers, no arm) against the obstacles: a TCP pose whose
     gripper already touches something needs no IK to be refused. Bounding spheres first, then
-    coal's exact test on the pairs that might touch."""
+    coal's exact test on the pairs that might touch.
 
-    def __init__(self, prims: Primitives):
-        shapes = obstacle_shapes(prims.spheres, prims.capsules, prims.boxes, prims.cylinders)
+    The broad phase runs compiled (kinematics.gripper_near: the bounding spheres with the same
+    formulas as the numpy it replaced, and each part's box against the obstacles' as coal's
+    AABB test did): a request asks some 70 of these tests, and numpy's per-operation overhead
+    and the AABB calls made each cost ~25 us before coal's exact test was asked anything
+    (issue 20). Both filters only skip pairs that cannot touch; coal.collide decides the rest."""
+
+    def __init__(self, prims: Primitives | None, shapes: list | None = None):
+        """From the primitives, or from obstacle_shapes' output of them when the caller has it."""
+        if shapes is None:
+            shapes = obstacle_shapes(prims.spheres, prims.capsules, prims.boxes, prims.cylinders)
+        from handover.services.planner.kinematics import gripper_near  # here: importing the planner must not load numba
+
+        self._gripper_near = gripper_near
         self._objects = [coal.CollisionObject(shape, coal.Transform3s(T[:3, :3].copy(), T[:3, 3].copy()))
                          for _, shape, T in shapes]
         self._names = [name for name, _, _ in shapes]
@@ -74,42 +90,178 @@ class GripperCheck:
         # refused lifting requests), and a planner asks thousands of tests a second.
         gripper = load_panda().gripper
         self._parts = [coal.CollisionObject(shape.geometry) for shape in gripper]
-        self._R0 = np.stack([shape.closed[:3, :3] for shape in gripper])  # (parts, 3, 3) in the TCP frame, closed
-        self._t0 = np.stack([shape.closed[:3, 3] for shape in gripper])
-        self._slide = np.stack([shape.slide for shape in gripper])
-        self._centre = np.stack([shape.center for shape in gripper])
-        self._radius = np.array([shape.radius for shape in gripper])[:, None, None]
-        boxes = [obj.getAABB() for obj in self._objects]
-        self._lo = np.array([b.min_ for b in boxes]).reshape(1, -1, 3)
-        self._hi = np.array([b.max_ for b in boxes]).reshape(1, -1, 3)
+        self._table = _gripper_table()
+        self._boxes = np.array([[*b.min_, *b.max_] for b in (obj.getAABB() for obj in self._objects)],
+                               dtype=float).reshape(-1, 6)
+        self._scratch()
+
+    def _scratch(self) -> None:
+        n = len(self._parts)
+        self._Rl, self._tl = np.empty((n, 3, 3)), np.empty((n, 3))
+        self._pairs = np.empty((n * len(self._objects), 2), dtype=np.int64)
+
+    def without(self, drop: list[int]) -> GripperCheck:
+        """The same check without the obstacles at positions ``drop`` (obstacle_shapes' order:
+        spheres, capsules, boxes, cylinders), sharing the coal objects: the grasp's check is
+        the standoff's without the block, and building a second one cost ~0.4 ms a request."""
+        keep = [i for i in range(len(self._objects)) if i not in set(drop)]
+        out = copy.copy(self)
+        out._objects = [self._objects[i] for i in keep]
+        out._names = [self._names[i] for i in keep]
+        out._boxes = self._boxes[keep].copy()
+        out._scratch()
+        return out
 
     def touches(self, T_tcp: np.ndarray, width: float) -> bool:
         """True when the gripper with its TCP at T_tcp, open to ``width``, touches an obstacle.
         A part whose bounding sphere meets no obstacle's box is not tested further."""
         T = np.asarray(T_tcp, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"T_tcp must be a finite 4x4 transform, got shape {T.shape}")
         w = float(width)
         if not (GRIPPER_WIDTH_MIN <= w <= GRIPPER_WIDTH_MAX):
             raise ValueError(f"gripper width must be in [{GRIPPER_WIDTH_MIN}, {GRIPPER_WIDTH_MAX}] m, got {w}")
         if not self._objects:
             return False
-        R, p = T[:3, :3], T[:3, 3]
-        Rl = R @ self._R0  # every part's pose in one go
-        tl = (self._t0 + w * self._slide) @ R.T + p
-        c = np.einsum("kij,kj->ki", Rl, self._centre) + tl
-        near = np.all((c[:, None, :] + self._radius >= self._lo) & (c[:, None, :] - self._radius <= self._hi), axis=2)
-        request = self._request
-        for k in np.flatnonzero(near.any(axis=1)):
-            part = self._parts[k]
-            part.setTransform(coal.Transform3s(np.ascontiguousarray(Rl[k]), tl[k]))
-            part.computeAABB()
-            box = part.getAABB()
-            for i in np.flatnonzero(near[k]):
-                obj = self._objects[i]
-                if box.overlap(obj.getAABB()) and coal.collide(part, obj, request, coal.CollisionResult()):
-                    return True
+        Rl, tl, pairs = self._Rl, self._tl, self._pairs
+        count = self._gripper_near(np.ascontiguousarray(T), w, self._table, self._boxes, Rl, tl, pairs)
+        request, last = self._request, -1
+        for k, i in pairs[:count].tolist():
+            if k != last:
+                part, last = self._parts[k], k
+                part.setTransform(coal.Transform3s(Rl[k], tl[k]))
+            if coal.collide(part, self._objects[i], request, coal.CollisionResult()):
+                return True
         return False
+
+
+@functools.cache
+def _gripper_table() -> np.ndarray:
+    """kinematics.gripper_near's rows, one per gripper part (process constants): its closed
+    rotation (row-major) and translation in the TCP frame, slide per metre of opening,
+    bounding-sphere centre and radius, and its own box's centre and half extents."""
+    rows = []
+    for shape in load_panda().gripper:
+        shape.geometry.computeLocalAABB()
+        lo = np.asarray(shape.geometry.aabb_local.min_, dtype=float)
+        hi = np.asarray(shape.geometry.aabb_local.max_, dtype=float)
+        rows.append([*shape.closed[:3, :3].ravel(), *shape.closed[:3, 3], *shape.slide, *shape.center, shape.radius,
+                     *(0.5 * (lo + hi)), *(0.5 * (hi - lo))])
+    return np.array(rows, dtype=float)  # writable: numba compiles anew for read-only arrays
+
+
+class SceneOfShapes(CollisionScene):
+    """A CollisionScene built from obstacle_shapes' output, so that one request's scenes share
+    one set of coal shapes, and without the distance scratch until ``min_distance`` asks.
+
+    Why: the planner builds two scenes of nearly the same obstacles for every grasp request
+    (``full`` and ``grasp``, the latter without the block) and checks the gripper against the
+    same shapes. Each CollisionScene converts the primitives to coal shapes again (~0.2 ms)
+    and makes two geometry data, one of them only for ``min_distance`` (~0.3 ms each), which
+    the planner never calls: a millisecond of a 10-15 ms request (issue 20). The fields and
+    checks are CollisionScene's own (``collides``, ``checker`` and ``min_distance`` are
+    inherited unchanged, and the sphere model reads ``_geom`` and ``_self_pairs`` as
+    before); only the construction differs, and tests/test_planner_speed.py checks that both
+    constructions answer alike. A lazy distance scratch in shared/panda.py's CollisionScene
+    would make the second half of this class unnecessary."""
+
+    def __init__(self, shapes: list[tuple[str, coal.CollisionGeometry, np.ndarray]], include_self: bool = True):
+        panda = load_panda()
+        self._model = panda.full_model
+        self.names = tuple(name for name, _, _ in shapes)
+        geom = panda.collision_model.copy()
+        if not include_self:
+            geom.removeAllCollisionPairs()
+        obstacles = [geom.addGeometryObject(pin.GeometryObject(name, 0, 0, pin.SE3(T), shape))
+                     for name, shape, T in shapes]
+        self._self_pairs = len(geom.collisionPairs)
+        for i in panda.scene_geometries:
+            for j in obstacles:
+                geom.addCollisionPair(pin.CollisionPair(i, j))
+        self._geom = geom
+        self._data = self._model.createData()
+        self._gdata = geom.createData()
+        self._broad = pin.BroadPhaseManager_NaiveCollisionManager(self._model, geom, self._gdata)
+
+    @functools.cached_property
+    def _ddata(self):
+        """CollisionScene's distance scratch (robot-obstacle pairs only), made on first use."""
+        ddata = self._geom.createData()
+        for k in range(self._self_pairs):
+            ddata.deactivateCollisionPair(k)
+        return ddata
+
+
+class SceneWithout:
+    """A SceneOfShapes with some of its obstacles left out, without a second scene: the grasp
+    scene is the full one without the block. Each check switches those obstacles' collisions
+    off for its own duration (pinocchio's GeometryObject.disableCollision, which its collision
+    and distance loops read at every pair) and back on after, so the full scene itself is never
+    changed between checks.
+
+    Why: building the grasp scene was the largest share of building a request's scenes, a
+    geometry data of some two hundred pairs, for a scene that differs from the full one by one
+    obstacle (issue 20; measured 0.7 ms of CPU a request saved, on the planner bench's scenes). Switching costs about a
+    microsecond a check. It offers CollisionScene's checks (``collides``, ``checker``,
+    ``min_distance``), the same answers as a CollisionScene of the remaining obstacles
+    (tests/test_planner_speed.py), but it is not one: no sphere model is built from it (only
+    the full scene is searched)."""
+
+    def __init__(self, scene: SceneOfShapes, geometries: list[int]):
+        self._scene = scene
+        self._off = [scene._geom.geometryObjects[i] for i in geometries]
+        n_robot = len(load_panda().collision_model.geometryObjects)
+        drop = {i - n_robot for i in geometries}
+        left = [(name, None, None) for k, name in enumerate(scene.names) if k not in drop]
+        self.names = tuple(name for name, _, _ in _renamed(left))
+        """The remaining obstacles' names, as a CollisionScene of them would name them."""
+        self._any = bool(left)
+
+    def _switch(self, off: bool) -> None:
+        for obj in self._off:
+            obj.disableCollision = off
+
+    def collides(self, q, width: float = GRIPPER_WIDTH_MAX) -> bool:
+        """CollisionScene.collides without the obstacles left out."""
+        self._switch(True)
+        try:
+            return self._scene.collides(q, width)
+        finally:
+            self._switch(False)
+
+    def checker(self, width: float = GRIPPER_WIDTH_MAX):
+        """CollisionScene.checker without the obstacles left out."""
+        inner, switch = self._scene.checker(width), self._switch
+
+        def collides(q) -> bool:
+            switch(True)
+            try:
+                return inner(q)
+            finally:
+                switch(False)
+
+        return collides
+
+    def min_distance(self, q, width: float = GRIPPER_WIDTH_MAX) -> float:
+        """CollisionScene.min_distance without the obstacles left out (inf when none is left)."""
+        if not self._any:
+            return math.inf
+        self._switch(True)
+        try:
+            return self._scene.min_distance(q, width)
+        finally:
+            self._switch(False)
+
+
+def _renamed(shapes: list) -> list:
+    """obstacle_shapes' names ("box[i]": the i-th of its kind) for a subset of its output."""
+    seen: dict[str, int] = {}
+    out = []
+    for name, shape, T in shapes:
+        kind = name.split("[", 1)[0]
+        out.append((f"{kind}[{seen.get(kind, 0)}]", shape, T))
+        seen[kind] = seen.get(kind, 0) + 1
+    return out
 
 
 def to_primitives(obstacles: list[Obstacle], padding: float = 0.0, skip: tuple[str, ...] = (),
@@ -192,33 +344,52 @@ class PlanScene:
     quarter of their cost (measured: 17-19 ms of CPU a request before, 13 ms after). A joint
     request needs only ``full``."""
 
-    def __init__(self, full: Primitives, grasp: Primitives, sight_line: tuple | None):
+    def __init__(self, full: Primitives, grasp: Primitives, sight_line: tuple | None, block_at: list[int] | None = None):
         self._full, self._grasp, self._line = full, grasp, sight_line
+        self._block_at = block_at
+        """Where the block's shapes sit among full's (obstacle_shapes' order), when grasp is
+        full without them: the grasp's gripper check is then full's without those."""
+
+    @functools.cached_property
+    def _shapes(self) -> list:
+        """full's obstacles as coal shapes, made once for the scenes and the gripper checks."""
+        p = self._full
+        return obstacle_shapes(p.spheres, p.capsules, p.boxes, p.cylinders)
 
     @functools.cached_property
     def full(self) -> CollisionScene:
         """Everything: the path to the standoff, the drop, joint goals."""
-        return self._full.scene()
+        return SceneOfShapes(self._shapes)
 
     @functools.cached_property
-    def grasp(self) -> CollisionScene:
-        """Everything but the block: the grasp pose and the approach."""
-        return self.full if self._grasp is self._full else self._grasp.scene()
+    def grasp(self) -> CollisionScene | SceneWithout:
+        """Everything but the block: the grasp pose and the approach (the full scene with the
+        block switched off, SceneWithout)."""
+        if self._grasp is self._full:
+            return self.full
+        if self._block_at is not None:
+            n_robot = len(load_panda().collision_model.geometryObjects)
+            return SceneWithout(self.full, [n_robot + i for i in self._block_at])
+        return self._grasp.scene()
 
     @functools.cached_property
     def sight(self) -> CollisionScene | None:
         """The camera-to-block sight line alone; None when there is no camera or no block pose."""
-        return None if self._line is None else CollisionScene(capsules=[self._line], include_self=False)
+        return None if self._line is None else SceneOfShapes(obstacle_shapes(capsules=[self._line]), include_self=False)
 
     @functools.cached_property
     def gripper_full(self) -> GripperCheck:
         """The gripper alone against everything (standoff pre-check)."""
-        return self._full.gripper_check()
+        return GripperCheck(None, self._shapes)
 
     @functools.cached_property
     def gripper_grasp(self) -> GripperCheck:
         """The gripper alone against everything but the block (grasp pre-check)."""
-        return self.gripper_full if self._grasp is self._full else self._grasp.gripper_check()
+        if self._grasp is self._full:
+            return self.gripper_full
+        if self._block_at is not None:
+            return self.gripper_full.without(self._block_at)
+        return self._grasp.gripper_check()
 
 
 class GroupCheck:
@@ -270,4 +441,20 @@ def build_scene(obstacles: list[Obstacle], padding: float, eye: np.ndarray | Non
     has_block = any(ob.name == BLOCK for ob in obstacles)
     grasp = to_primitives(obstacles, padding, skip=(BLOCK,)) if has_block else full
     line = sight_line(eye, target, sight_margin, sight_radius) if eye is not None and target is not None else None
-    return PlanScene(full, grasp, line)
+    return PlanScene(full, grasp, line, _positions(obstacles, BLOCK) if has_block else None)
+
+
+def _positions(obstacles: list[Obstacle], name: str) -> list[int]:
+    """Where the obstacles called ``name`` land among to_primitives' shapes, in the order
+    obstacle_shapes makes them (spheres, capsules, boxes, cylinders, each in input order)."""
+    kinds = (Sphere, Capsule, Box, Cylinder)
+    counts = [sum(isinstance(ob, k) for ob in obstacles) for k in kinds]
+    offsets = [sum(counts[:i]) for i in range(len(kinds))]
+    seen = [0] * len(kinds)
+    out = []
+    for ob in obstacles:
+        k = next(i for i, kind in enumerate(kinds) if isinstance(ob, kind))
+        if ob.name == name:
+            out.append(offsets[k] + seen[k])
+        seen[k] += 1
+    return out
