@@ -1,4 +1,4 @@
-"""``handover classifier ...``: train, export, evaluate and benchmark the grasp classifier."""
+"""``handover classifier ...``: train, export, evaluate, calibrate and benchmark the grasp classifier."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from rich.table import Table
 from handover.cli_output import lines, stderr, stdout
 from handover.shared.taxonomy import GRASP_CLASSES
 
-app = typer.Typer(help="The grasp classifier: train it, export it to ONNX, evaluate it, benchmark it.", no_args_is_help=True)
+app = typer.Typer(help="The grasp classifier: train it, export it to ONNX, evaluate it, calibrate it, benchmark it.", no_args_is_help=True)
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 
 
@@ -142,8 +142,65 @@ def evaluate(
         st = result["steady"]
         table.add_row("steady hand over the table", str(st["n"]), f"{st['accuracy']:.3f}", "")
     ece = result["calibration"]["ece"]
-    table.add_row(f"expected calibration error ({ev.ECE_BINS} bins)", str(result["n"]), "-" if ece is None else f"{ece:.4f}", "")
+    table.add_row(f"expected calibration error ({ev.ECE_BINS} bins, temperature {net.temperature:.4g})", str(result["n"]),
+                  "-" if ece is None else f"{ece:.4f}", "")
+    sp = result["confidence"]
+    if sp["n"]:
+        table.add_row("entropy p50 / p90 / p99 (nats)", str(sp["n"]),
+                      f"{sp['entropy_p50']:.3f} / {sp['entropy_p90']:.3f} / {sp['entropy_p99']:.3f}", "")
+        table.add_row("top probability p1", str(sp["n"]), f"{sp['top_p1']:.3f}", "")
     stdout().print(table)
+
+
+@app.command()
+def calibrate(
+    data: Annotated[Path, typer.Option(help="Dataset directory of held-out subjects (never the training ones) to fit the temperature on.")],
+    check: Annotated[Optional[Path], typer.Option(help="Another dataset of unseen subjects, none of --data's, to report the fit on "
+                                                       "(the figure that counts).")] = None,
+    model: Annotated[Optional[Path], typer.Option(help="The .onnx whose card gets the temperature (default: the shipped model).")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Fit and print, but leave the card as it is.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """Temperature scaling: fit the temperature minimising the negative log-likelihood on --data's crops,
+    print ECE, NLL and accuracy before (the card's temperature) and after, and write it into the model's
+    card (the .onnx and its sha256 stay as they are)."""
+    from handover.services.classifier.model import DEFAULT_MODEL, GraspModel
+    from handover.services.classifier.training import calibrate as cal
+    from handover.services.classifier.training import evaluate as ev
+
+    _need(data, "dataset directory")
+    if check is not None:
+        _need(check, "dataset directory")
+    net = GraspModel.load(model or DEFAULT_MODEL)
+    try:
+        result = cal.calibrate(net, data, check)
+    except cal.CalibrationError as exc:  # training subjects, an unusable set: one line, no traceback
+        stderr().print(f"error: {exc}", highlight=False, markup=False)
+        raise typer.Exit(2) from None
+    command = f"handover classifier calibrate --data {data.name}" + (f" --check {check.name}" if check is not None else "")
+    result["written"] = None if dry_run else str(cal.write_temperature(net.path, result, command))
+    if as_json:
+        print(json.dumps(result))
+    else:
+        table = Table(title=f"{net.path.name}: temperature {result['temperature_before']:.4g} -> {result['temperature']:.4f} "
+                            f"(fitted on {data}, {ev.ECE_BINS}-bin ECE)")
+        for col in ("set", "subjects", "n", "temperature", "ECE", "NLL (nats)", "accuracy", "entropy p50 / p90 / p99", "top p1"):
+            table.add_column(col)
+        for key, name in (("fit", f"fit: {data}"), ("check", f"check: {check}")):
+            if key not in result:
+                continue
+            r = result[key]
+            subj = r["source"]["subjects"]
+            for when in ("before", "after"):
+                f, sp = r[when], r[when]["spread"]
+                table.add_row(f"{name} ({when})", f"{subj[0]}-{subj[-1]}", str(r["n"]), f"{f['temperature']:.4f}", f"{f['ece']:.4f}",
+                              f"{f['nll']:.4f}", f"{f['accuracy']:.4f}",
+                              f"{sp['entropy_p50']:.3f} / {sp['entropy_p90']:.3f} / {sp['entropy_p99']:.3f}", f"{sp['top_p1']:.3f}")
+        stdout().print(table)
+    if dry_run:
+        stderr().print("dry run: the card is unchanged", highlight=False)
+    else:
+        stderr().print(f"wrote temperature {result['temperature']:.6g} into {result['written']}", highlight=False, markup=False)
 
 
 @app.command()

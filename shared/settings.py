@@ -176,6 +176,16 @@ class PlannerSettings(Section):
     """planner: candidate geometry, collision margins, search and time budgets (see
     services/planner for why each default is what it is)."""
 
+    robot_model: Literal["panda", "fr3"] = Field(
+        default="panda",
+        description="the arm the plans are for (handover.shared.panda.planning_limits): its joint range within the kinematic "
+        "model's, and its velocity, acceleration and jerk at dynamics_factor; set it as franka.model is (compose: FRANKA_MODEL)",
+    )
+    dynamics_factor: float = Field(
+        default=1.0, gt=0, le=1,
+        description="plans move at this fraction of the model's velocity, acceleration and jerk: franka.dynamics_factor's value, "
+        "or the driver refuses them as too fast (compose: FRANKA_DYNAMICS_FACTOR)",
+    )
     standoff_m: float = Field(default=0.10, gt=0, le=0.4, description="standoff distance back along the approach axis")
     lead_in_m: float = Field(
         default=0.12, ge=0, le=0.3,
@@ -288,12 +298,14 @@ class TaskerSettings(Section):
     gate_enabled: bool = Field(default=True, description="an uncertain classification is no hand to take from (entropy gate)")
     gate_entropy_max: float = Field(
         default=0.5, gt=0, le=1.95,
-        description="nats; above this the classification is uncertain. 0.5 is a 80/20 split between two classes; the shipped "
-        "model's in-taxonomy crops on unseen subjects stay under 0.37 (p99), out-of-taxonomy ones go to 1.7 (max ln 7 = 1.95)",
+        description="nats; above this the classification is uncertain. 0.5 is a 80/20 split between two classes; with the shipped "
+        "card's temperature, in-taxonomy crops of unseen subjects stay under 0.34-0.46 (p99; 0.85-0.90 uncalibrated), "
+        "out-of-taxonomy ones reach 1.7 (max ln 7 = 1.95)",
     )
     gate_top_min: float = Field(
         default=0.8, gt=0, le=1,
-        description="below this top class probability the classification is uncertain (in-taxonomy crops: p1 0.93)",
+        description="below this top class probability the classification is uncertain (calibrated, in-taxonomy crops of unseen "
+        "subjects: p1 0.87-0.91)",
     )
     watch_tolerance_m: float = Field(
         default=0.02, gt=0, le=0.2,

@@ -577,7 +577,7 @@ def test_a_driver_recording_is_classified_as_well_as_our_own_feed(scene_feeds):
     with open_feed(own) as ra, open_feed(folder) as rb:
         fa, fb = list(ra.frames()), list(rb.frames())
     assert len(fa) == len(fb) == 60
-    n = {"hands": 0, "status": 0, "gate": 0, "holding": 0, "passed": 0, "passed_same": 0, "right": 0, "right_same": 0}
+    n = {"hands": 0, "status": 0, "held": 0, "gate": 0, "holding": 0, "passed": 0, "passed_same": 0, "right": 0, "right_same": 0}
     tv_right, labels = [], set()
     for x, y in zip(fa, fb):
         assert x.stamp_ns == y.stamp_ns
@@ -589,7 +589,9 @@ def test_a_driver_recording_is_classified_as_well_as_our_own_feed(scene_feeds):
             n["status"] += a.status == b.status
             if a.status != "ok" or b.status != "ok":
                 continue
-            n["gate"] += uncertain(a, gate) == uncertain(b, gate)
+            if a.hand_has_obj or b.hand_has_obj:  # the gate decides only for a hand that holds a block (tasker core: `has and ...`)
+                n["held"] += 1
+                n["gate"] += uncertain(a, gate) == uncertain(b, gate)
             n["holding"] += a.hand_has_obj == b.hand_has_obj
             if not uncertain(a, gate):
                 n["passed"] += 1
@@ -613,6 +615,6 @@ def test_a_driver_recording_is_classified_as_well_as_our_own_feed(scene_feeds):
     hands = n["hands"]
     assert hands == 120 and n["status"] == hands
     assert n["right"] == 60 and n["right_same"] >= 0.95 * 60 and float(np.mean(tv_right)) < 0.05, n
-    assert n["gate"] >= 0.95 * hands and n["holding"] >= 0.95 * hands, n
+    assert n["held"] >= 55 and n["gate"] >= 0.95 * n["held"] and n["holding"] >= 0.95 * hands, n
     assert n["passed"] >= 60 and n["passed_same"] >= 0.95 * n["passed"], n
     assert labels  # the scene is classified at all (an open palm turning into a pinch from above)

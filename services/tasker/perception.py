@@ -205,9 +205,10 @@ def uncertain(est: GraspEstimate | None, s: TaskerSettings) -> bool:
     Why: the classifier always names a class, even for a grasp outside the taxonomy. Acting on
     the likeliest class of an unsure reading sends the gripper into fingers that are not where
     that class puts them, and again each time it replans. The thresholds come from the shipped
-    model on crops of unseen subjects (the settings' descriptions): in-taxonomy readings stay
-    under 0.37 nats at the 99th percentile, out-of-taxonomy ones spread up to 1.7 of the 1.95
-    possible."""
+    model, calibrated (its card's temperature), on crops of unseen subjects (the settings'
+    descriptions): in-taxonomy readings stay under 0.34-0.46 nats at the 99th percentile,
+    out-of-taxonomy ones spread up to 1.7 of the 1.95 possible. Only a hand that holds a block
+    is gated: an empty hand is never approached, whatever its reading."""
     if est is None or not s.gate_enabled or est.probabilities is None:
         return False
     h = est.entropy if est.entropy is not None else 0.0

@@ -106,14 +106,32 @@ def calibration(probs: np.ndarray, truth: np.ndarray, bins: int = ECE_BINS) -> d
     return {"ece": float(ece), "bins": table}
 
 
+def confidence_spread(probs: np.ndarray) -> dict:
+    """The figures the entropy gate is set on: entropy (nats) at p50 / p90 / p99 / max, and the
+    top probability at p1 / p50. The gate's descriptions (shared/settings.py) cite the p99 entropy
+    and the p1 top probability of in-taxonomy crops."""
+    from handover.services.classifier.model import entropy
+
+    probs = np.asarray(probs, dtype=np.float64)
+    if len(probs) == 0:
+        return {"n": 0}
+    h, top = entropy(probs), probs.max(axis=1)
+    return {"n": len(probs),
+            "entropy_p50": float(np.percentile(h, 50)), "entropy_p90": float(np.percentile(h, 90)),
+            "entropy_p99": float(np.percentile(h, 99)), "entropy_max": float(h.max()),
+            "top_p1": float(np.percentile(top, 1)), "top_p50": float(np.percentile(top, 50))}
+
+
 def predict_clouds(model, points: np.ndarray, R_base_camera: np.ndarray, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Logits and predicted classes of dataset crops (hand-centred camera-frame points)."""
+    """The network's logits (before the card's temperature: what the ONNX file computes, checked
+    against torch, and what a temperature is fitted on) and predicted classes of dataset crops
+    (hand-centred camera-frame points). Probabilities: ``model.probabilities(logits)``."""
     from handover.services.classifier.features import gravity_aligned, network_inputs
 
     logits = []
     for s in range(0, len(points), batch):
         xyz = np.stack([gravity_aligned(p, R) for p, R in zip(points[s : s + batch], R_base_camera[s : s + batch])])
-        logits.append(model.logits(network_inputs(xyz)))
+        logits.append(model.network_logits(network_inputs(xyz)))
     out = np.concatenate(logits) if logits else np.zeros((0, len(GRASP_CLASSES)), np.float32)
     return out, out.argmax(axis=1)
 
@@ -122,12 +140,13 @@ def evaluate_dataset(model, data_dir: Path) -> dict:
     """Score the model on every crop of a dataset (make it from subjects it never saw)."""
     from handover.world.dataset import load_dataset
 
-    from handover.services.classifier.model import softmax
-
     manifest, arrays = load_dataset(data_dir)
     logits, pred = predict_clouds(model, arrays["points"], arrays["R_base_camera"])
     result = score(pred, arrays["label"].astype(np.int64))
-    result["calibration"] = calibration(softmax(logits.astype(np.float64)), arrays["label"].astype(np.int64))
+    probs = model.probabilities(logits)  # the card's temperature, as the service core applies it
+    result["calibration"] = calibration(probs, arrays["label"].astype(np.int64))
+    result["calibration"]["temperature"] = model.temperature
+    result["confidence"] = confidence_spread(probs)
     result["source"] = {"data": str(data_dir), "subjects": sorted(int(s) for s in np.unique(arrays["subject"])), "seed": manifest.get("seed")}
     return result
 
@@ -169,7 +188,10 @@ def evaluate_feed(model, feed_path: Path) -> dict:
                     steady.append(speed is not None and speed < STEADY_SPEED and pos[2] > OVER_TABLE_Z)
     preds, truths, steady = np.asarray(preds, np.int64), np.asarray(truths, np.int64), np.asarray(steady, bool)
     result = score(preds, truths)
-    result["calibration"] = calibration(np.asarray(probs, dtype=np.float64).reshape(len(truths), -1), truths)
+    probs = np.asarray(probs, dtype=np.float64).reshape(len(truths), -1)  # the core's, at the card's temperature
+    result["calibration"] = calibration(probs, truths)
+    result["calibration"]["temperature"] = model.temperature
+    result["confidence"] = confidence_spread(probs)
     result["source"] = {"feed": str(feed_path)}
     result["hand_status"] = statuses
     result["steady"] = score(preds[steady], truths[steady]) if steady.any() else None
