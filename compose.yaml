@@ -30,7 +30,9 @@
 # place, on the same messages, from its own image (built with franky):
 #   ROBOT_SERVICE=franka FRANKA_HOST=172.16.0.2 docker compose -p handover --profile franka up --scale robot_sim=0
 # (--scale robot_sim=0: two robots must never publish one cell's robot/state; ROBOT_SERVICE: the
-# robot the panel's /readyz waits for). FRANKA_MODEL=fr3 for an FR3 (or franky-sim).
+# robot the panel's /readyz waits for). FRANKA_MODEL=fr3 for an FR3 (or franky-sim), and
+# FRANKA_DYNAMICS_FACTOR below 1 to slow the arm: the planner plans to the same model and factor
+# as the driver checks against.
 
 x-build: &build
   context: .
@@ -168,6 +170,9 @@ services:
     environment:
       <<: *handover-env
       HANDOVER_BUS__USER: planner
+      # plans for the arm the franka driver checks them against (the Panda under robot_sim)
+      HANDOVER_PLANNER__ROBOT_MODEL: ${FRANKA_MODEL:-panda}
+      HANDOVER_PLANNER__DYNAMICS_FACTOR: ${FRANKA_DYNAMICS_FACTOR:-1.0}
     volumes:
       - bus-planner:/run/handover-bus:ro
 
@@ -216,6 +221,7 @@ services:
       HANDOVER_BUS__USER: franka
       HANDOVER_FRANKA__HOST: ${FRANKA_HOST:-172.16.0.2}
       HANDOVER_FRANKA__MODEL: ${FRANKA_MODEL:-panda}
+      HANDOVER_FRANKA__DYNAMICS_FACTOR: ${FRANKA_DYNAMICS_FACTOR:-1.0}
     volumes:
       - bus-franka:/run/handover-bus:ro
 

@@ -355,6 +355,22 @@ A request the planner refuses as malformed gets no PlanResult: the query ends wi
 that names the problem."""
 
 
+class TimingLimits(Model):
+    """The joint velocity and acceleration limits a plan was timed to (the planner's arm model at
+    its dynamics factor): whoever corrects the plan afterwards (the executive re-aims the
+    approach) keeps to them, so a driver that checks that arm still takes it."""
+
+    v_max: tuple[float, float, float, float, float, float, float] = Field(description="rad/s per joint")
+    a_max: tuple[float, float, float, float, float, float, float] = Field(description="rad/s^2 per joint")
+
+    @field_validator("v_max", "a_max")
+    @classmethod
+    def _positive(cls, v):
+        if min(v) <= 0:
+            raise ValueError("every joint's limit must be positive")
+        return v
+
+
 class PlanResult(Message):
     request_id: str
     ok: bool
@@ -368,6 +384,8 @@ class PlanResult(Message):
     advice: str | None = Field(
         default=None, description="when no grasp could be planned: what the person could do (raise the block, bring it "
         "closer, turn the hand...), from what stopped the candidates; null: nothing to say")
+    timing_limits: TimingLimits | None = Field(
+        default=None, description="the limits the trajectories were timed to (null: the Panda's, as before the field)")
 
 
 # --------------------------------------------------------------------------------------------

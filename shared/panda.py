@@ -110,6 +110,11 @@ class Limits:
     j_max: np.ndarray
     label: str = ""
 
+    def within(self, other: Limits) -> Limits:
+        """The tighter of these and ``other`` on every joint and every limit (positions included)."""
+        return Limits(np.maximum(self.q_min, other.q_min), np.minimum(self.q_max, other.q_max), np.minimum(self.v_max, other.v_max),
+                      np.minimum(self.a_max, other.a_max), np.minimum(self.j_max, other.j_max), self.label)
+
     def scaled(self, factor: float, caps: Limits | None = None, label: str = "") -> Limits:
         """Velocity, acceleration and jerk at ``factor`` of these (within ``caps`` first, the
         most the controller will command); positions unchanged. Franky's dynamics factor scales
@@ -125,6 +130,21 @@ PANDA_LIMITS = Limits(Q_MIN, Q_MAX, V_MAX, A_MAX, J_MAX)
 FR3_LIMITS = Limits(FR3_Q_MIN, FR3_Q_MAX, FR3_V_MAX, FR3_A_MAX, FR3_J_MAX, "fr3")
 ROBOT_LIMITS = {"panda": PANDA_LIMITS, "fr3": FR3_LIMITS}
 """The models a Franka driver may be set to (``franka.model``), by name."""
+
+
+
+def planning_limits(model: str = "panda", dynamics_factor: float = 1.0) -> Limits:
+    """What a plan for ``model`` must keep to: its limits within the Panda's, at
+    ``dynamics_factor``. Within the Panda's because the planner's kinematic model is the
+    Panda's URDF (its IK and collision checks; the FR3's range reaches past it on joints 6 and 7
+    and falls short on 1, 4, 5 and 6), and because the Franka driver checks a plan against the
+    model's limits within franky's own caps, which are the Panda's on franky-sim (it refused an
+    FR3-timed plan at 2.29 rad/s on joint 1 against its 2.175) and libfranka's defaults: a plan
+    within both is one it takes. Raises ValueError for an unknown model."""
+    if model not in ROBOT_LIMITS:
+        raise ValueError(f"unknown robot model {model!r}; expected one of {', '.join(ROBOT_LIMITS)}")
+    return ROBOT_LIMITS[model].within(PANDA_LIMITS).scaled(dynamics_factor, label=model if model != "panda" else "")
+
 
 TCP_FRAME = "panda_hand_tcp"
 FLANGE_FRAME = "panda_link8"

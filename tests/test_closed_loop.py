@@ -385,3 +385,17 @@ def test_the_persons_parts_are_named_where_they_are():
     assert np.allclose(person.cap_a[idx["right hand"][:len(skin.r)]], skin.a)
     assert np.allclose(person.ell_c[ells.index("head")], J["HEAD"])
     assert person.ell_c[ells.index("torso")][2] > person.ell_c[ells.index("hip")][2]
+
+
+def test_a_wrist_is_kept_between_a_folded_and_a_stretched_arm():
+    """Flinches, repositions and drift add up; the person's wrist stays where an elbow can put it
+    (the full run of session 29 lost a trial to a wrist 5.7 cm from the shoulder)."""
+    w = ClosedLoopWorld("attentive", 0, 57)
+    for d in (0.0, 0.03, 0.2, 0.4, 2.0):
+        T = np.eye(4)
+        T[:3, 3] = w._shoulder + d * np.array([0.6, 0.0, -0.8])
+        n = float(np.linalg.norm(w._reachable(T)[:3, 3] - w._shoulder))
+        assert w._fold - 1e-9 <= n <= w._reach + 1e-9
+        if w._fold <= d <= w._reach:
+            assert n == pytest.approx(d)
+    w.scene = w._compose(0.0)  # composes: the elbow found

@@ -12,10 +12,10 @@ the gripper reports as held, the closed hand carried to the drop and opened ther
 TrialRecord with outcome success -- not that a block was held (there is none to hold; the record
 has no ``object_position``, which only robot_sim's world gives).
 
-Settings beside the robot_sim test's (tests/test_run.py): the driver's model is ``panda``, since
-the planner plans to the Panda's limits (a plan at the Panda's 15-20 rad/s^2 is refused by an
-FR3's 10: docs/franka.md, the next slice of issue 14; the test checks that the arm stayed
-within the FR3's joint range all the same); franky-sim's wrist hums at about 0.09
+Settings beside the robot_sim test's (tests/test_run.py): the arm is an FR3 for the driver and
+for the planner alike (``franka.model`` and ``planner.robot_model``: the planner keeps to the
+FR3's joint range and times its plans to the FR3's limits, so the driver, which checks them
+against those, takes every one; the test checks the arm stayed within the FR3's range); franky-sim's wrist hums at about 0.09
 rad/s while it holds a pose, so the driver and the executive count 0.15 rad/s as standing
 still; and the feed holds the block out for longer (16 s in all, against 7.5 s), as franky-sim on two busy
 cores runs slower than real time and the arm's motions stretch with it.
@@ -54,11 +54,11 @@ def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monk
 
     feed = cached_feed("present-on-open-palm", 0, duration=FEED_S)
     base = free_port_block(6)
-    settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10},
+    settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10, "robot_model": "fr3"},
                         tasker={"still_rad_s": STILL_RAD_S})
     monkeypatch.setattr(run_mod, "LOOP_SERVICES", LOOP)  # run_feed's loop, franka in robot_sim's place
     with FrankySim() as sim:
-        for k, v in {"HANDOVER_FRANKA__HOST": sim.host, "HANDOVER_FRANKA__MODEL": "panda",
+        for k, v in {"HANDOVER_FRANKA__HOST": sim.host, "HANDOVER_FRANKA__MODEL": "fr3",
                      "HANDOVER_FRANKA__STILL_RAD_S": str(STILL_RAD_S)}.items():
             monkeypatch.setenv(k, v)  # the launcher hands its environment to every child
         out: dict = {}

@@ -267,3 +267,35 @@ def test_the_approach_line_check_answers_as_a_scan_from_the_start_does():
             assert ap._segment_on_line(*args) == scan
             verdicts.append(scan)
     assert True in verdicts and False in verdicts
+
+
+def test_plans_for_an_fr3_keep_to_its_limits_and_pass_its_check():
+    """planner.robot_model=fr3: the FR3's joint range (within the kinematic model's) and its
+    10 rad/s^2, 5,000 rad/s^3, so the Franka driver's FR3 check (shared/motion) takes every plan;
+    the Panda's plans, at up to 20 rad/s^2, it refuses."""
+    from handover.shared.motion import check_trajectory
+    from handover.shared.panda import FR3_LIMITS, planning_limits
+    from handover.shared.settings import PlannerSettings
+
+    fr3, panda = Planner(PlannerSettings(robot_model="fr3")), Planner()
+    lim = planning_limits("fr3")
+    assert (lim.q_min >= FR3_LIMITS.q_min).all() and (lim.q_max <= FR3_LIMITS.q_max).all()
+    assert (lim.q_min >= Q_MIN).all() and (lim.q_max <= Q_MAX).all()
+    refused_panda = 0
+    rng = np.random.default_rng(3)
+    for k in range(6):
+        req = handover_request(rng, ("on-open-palm", "pinch-top", "pinch-side")[k % 3])
+        for planner in (fr3, panda):
+            res = planner.plan(req)
+            assert res.ok, res.error
+            for traj in (res.trajectory, res.approach):
+                P = np.asarray(traj.positions)
+                why = check_trajectory(traj, P[0], np.zeros(7), 1e-6, 0.02, FR3_LIMITS)  # robot_sim's and the driver's slack
+                if planner is fr3:
+                    assert why is None, why
+                    assert (P >= lim.q_min - 1e-9).all() and (P <= lim.q_max + 1e-9).all()
+                else:
+                    refused_panda += why is not None
+    assert refused_panda > 0  # the Panda's timing is not the FR3's: this test can tell them apart
+    with pytest.raises(ValueError, match="unknown robot model"):
+        planning_limits("ur5")

@@ -20,7 +20,7 @@ from handover.services.planner import approach, kinematics, rrt
 from handover.services.planner.candidates import feasible_goals
 from handover.services.planner.core import Planner
 from handover.services.planner.handover_scenes import handover_request
-from handover.services.planner.ik import _RANGE, POS_TOL, ROT_TOL, IKSolver
+from handover.services.planner.ik import POS_TOL, ROT_TOL, IKSolver
 from handover.services.planner.scene import (
     BLOCK,
     GripperCheck,
@@ -150,7 +150,7 @@ def test_random_seeds_are_generator_uniform_bit_for_bit():
     Generator.uniform(Q_MIN, Q_MAX) computes: the same seeds as before, from the same stream."""
     a, b = np.random.default_rng(11), np.random.default_rng(11)
     for n in (1, 5, 6, 40):
-        assert np.array_equal(a.uniform(Q_MIN, Q_MAX, size=(n, 7)), Q_MIN + _RANGE * b.random((n, 7)))
+        assert np.array_equal(a.uniform(Q_MIN, Q_MAX, size=(n, 7)), Q_MIN + (Q_MAX - Q_MIN) * b.random((n, 7)))
     assert a.random() == b.random()
 
 

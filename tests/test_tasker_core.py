@@ -681,6 +681,26 @@ def test_the_final_approach_is_re_aimed_at_a_hand_that_moved_a_little(planner):
     assert w.sim.counts["refused"] == 0 and w.records[0].outcome == "success"
 
 
+def test_a_re_aimed_approach_keeps_to_the_limits_the_plan_was_timed_to():
+    """Planned for an FR3 at dynamics factor 0.45 (4.5 rad/s^2 on every joint, PlanResult.timing_limits;
+    the factor keeps its speeds within this world's robot_sim, a Panda), the re-aimed approach
+    stays within those limits: the Franka driver's check at that factor takes it."""
+    from handover.shared.motion import check_trajectory
+    from handover.shared.panda import planning_limits
+    from handover.shared.settings import PlannerSettings
+
+    hand = Hand()
+    limits = planning_limits("fr3", 0.45)
+    w = World(Planner(PlannerSettings(robot_model="fr3", dynamics_factor=0.45)), [hand])
+    assert w.run(8.0, until=lambda w: w.operator == "follow plan")
+    hand.wrist = hand.wrist + np.array([0.0, 0.015, 0.0])
+    assert w.run(8.0, until=lambda w: w.ex.motion is not None and w.ex.motion.purpose == "approach")
+    g = w.ex.goal
+    assert "-r" in g.approach.trajectory_id and np.allclose(g.a_max, limits.a_max)
+    P = np.asarray(g.approach.positions)
+    assert check_trajectory(g.approach, P[0], np.zeros(7), 1e-6, 0.02, limits) is None
+
+
 def test_a_block_lost_with_the_robot_ends_the_trial_as_a_drop_and_the_next_block_is_planned_for(planner):
     """robot_sim killed while carrying the block (tests/test_faults.py): the restarted robot holds
     nothing. The trial ends as object_drop, and the grasp it was taken with ends with it: kept,

@@ -135,6 +135,10 @@ RETRACT_AFTER_S = 0.5
 RETRACT_S = 1.2
 REACH_LIMIT = 0.97
 """The wrist stays within this fraction of the arm's length from the shoulder."""
+FOLD_LIMIT = 0.25
+"""...and at least this fraction of it away (a folded elbow's flesh stops the wrist there): a
+flinch back towards the body on top of a reposition brought one wrist 5.7 cm from the shoulder,
+which no elbow reaches (the full run of session 29 scored that trial an error)."""
 CLEAR_M = 0.25
 """After a flinch, the hand comes back only once the gripper is this far from where it will be."""
 FLINCH_M = 0.12
@@ -476,6 +480,7 @@ class ClosedLoopWorld:
         sign = 1.0 if side == "left" else -1.0
         self._shoulder = (self.person.T() @ np.array([0.0, sign * d.shoulder_half_width, d.shoulder_height, 1.0]))[:3]
         self._reach = REACH_LIMIT * (d.upper_arm + d.forearm)
+        self._fold = max(FOLD_LIMIT * (d.upper_arm + d.forearm), abs(d.upper_arm - d.forearm) + 0.01)
         self.scene: Scene = self._compose(0.0)
 
     # -- the person -------------------------------------------------------------------------------
@@ -522,14 +527,16 @@ class ClosedLoopWorld:
 
     def _reachable(self, T: np.ndarray) -> np.ndarray:
         """``T`` with its wrist pulled in along the line to the shoulder to within ``REACH_LIMIT``
-        of the arm's length: drift, repositions and flinches add up, and a person stretches
-        only so far."""
+        of the arm's length, or pushed out to ``FOLD_LIMIT`` of it: drift, repositions and
+        flinches add up, and a person stretches only so far, and folds only so far."""
         v = T[:3, 3] - self._shoulder
         n = float(np.linalg.norm(v))
-        if n <= self._reach:
+        if self._fold <= n <= self._reach:
             return T
+        if n < 1e-9:  # at the shoulder itself: out the way the hanging arm points
+            v, n = self._rest_T[:3, 3] - self._shoulder, float(np.linalg.norm(self._rest_T[:3, 3] - self._shoulder))
         T = T.copy()
-        T[:3, 3] = self._shoulder + v * (self._reach / n)
+        T[:3, 3] = self._shoulder + v * (min(max(n, self._fold), self._reach) / n)
         return T
 
     def _compose(self, t: float) -> Scene:

@@ -106,7 +106,7 @@ def _dense_path(ik: IKSolver, q_standoff, T_grasp, start, goal, n: int, length: 
 
         status, k, dense, a, b = kinematics.line_ik(
             np.ascontiguousarray(T_grasp[:3, :3]), start, goal, n, np.ascontiguousarray(q_standoff, dtype=float), 30,
-            _ik._LO, _ik._HI, _ik.POS_TOL, _ik.ROT_TOL, _ik.DAMPING, _ik.MAX_STEP, _ik.STALL_ITERS, MAX_JOINT_JUMP,
+            ik.lo, ik.hi, _ik.POS_TOL, _ik.ROT_TOL, _ik.DAMPING, _ik.MAX_STEP, _ik.STALL_ITERS, MAX_JOINT_JUMP,
             _ik.SHOULDER, _ik.REACH, *kinematics.chain())
         where = f"{k / n * length:.3f} m into the approach"
         if status == 1:

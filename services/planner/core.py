@@ -68,8 +68,8 @@ from handover.services.planner.scene import (
     with_block_size,
 )
 from handover.shared.geometry import pose_matrix
-from handover.shared.messages import Box, PlanFailure, PlanRequest, PlanResult
-from handover.shared.panda import GRIPPER_WIDTH_MAX, Q_MAX, Q_MIN
+from handover.shared.messages import Box, PlanFailure, PlanRequest, PlanResult, TimingLimits
+from handover.shared.panda import GRIPPER_WIDTH_MAX, planning_limits
 from handover.shared.seeding import derive_seed
 from handover.shared.settings import PlannerSettings
 from handover.shared.taxonomy import GRASP_DEPTH_MIN, HOLDING_CLASSES, NOMINAL_BLOCK, extent_along
@@ -95,7 +95,11 @@ class Planner:
 
     def __init__(self, settings: PlannerSettings | None = None):
         self.settings = settings or PlannerSettings()
-        self.ik = IKSolver(self.settings.ik_seeds, self.settings.seed)
+        self.limits = planning_limits(self.settings.robot_model, self.settings.dynamics_factor)
+        """What every plan keeps to: the arm's joint range within the kinematic model's, and its
+        velocity, acceleration and jerk at the dynamics factor (``robot_model``: the Panda, or an
+        FR3 as franky-sim simulates; the Franka driver checks the same limits)."""
+        self.ik = IKSolver(self.settings.ik_seeds, self.settings.seed, limits=self.limits)
         self._seed = self.settings.seed
         self._searches = 0
 
@@ -117,20 +121,24 @@ class Planner:
         else:
             goal = Q_DROP if request.kind == "drop" else self._joint_vector(request.q_goal, "q_goal")
             result = self._to_joint(request, q_start, goal, deadline)
+        if result.ok:  # what the trajectories were timed to, for whoever corrects them (the executive's re-aim)
+            result.timing_limits = TimingLimits(v_max=tuple(float(v) for v in self.limits.v_max),
+                                                a_max=tuple(float(v) for v in self.limits.a_max))
         result.planning_time_s = time.perf_counter() - t0
         return result
 
     # -- helpers -------------------------------------------------------------------------------
 
-    @staticmethod
-    def _joint_vector(q, what: str) -> np.ndarray:
+    def _joint_vector(self, q, what: str) -> np.ndarray:
         arr = np.asarray(q, dtype=float)
-        bad = np.flatnonzero((arr < Q_MIN - LIMIT_TOL) | (arr > Q_MAX + LIMIT_TOL))
+        lo, hi = self.limits.q_min, self.limits.q_max
+        bad = np.flatnonzero((arr < lo - LIMIT_TOL) | (arr > hi + LIMIT_TOL))
         if bad.size:
             i = int(bad[0])
-            raise ValueError(f"{what}: joint {i + 1} = {arr[i]:.4f} rad is outside its limits "
-                             f"[{Q_MIN[i]:.4f}, {Q_MAX[i]:.4f}]")
-        return np.clip(arr, Q_MIN, Q_MAX)
+            model = f" ({self.limits.label})" if self.limits.label else ""
+            raise ValueError(f"{what}: joint {i + 1} = {arr[i]:.4f} rad is outside its limits{model} "
+                             f"[{lo[i]:.4f}, {hi[i]:.4f}]")
+        return np.clip(arr, lo, hi)
 
     def _scene(self, request: PlanRequest, target: np.ndarray | None):
         s = self.settings
@@ -138,14 +146,16 @@ class Planner:
                            s.sight_margin_m, s.sight_radius_m)
 
     def _timed(self, path: np.ndarray, tag: str):
-        return timing.parameterize(path, dt=self.settings.sample_dt_s, trajectory_id=f"{tag}-{uuid.uuid4().hex[:8]}")
+        L = self.limits
+        return timing.parameterize(path, dt=self.settings.sample_dt_s, max_velocity=L.v_max, max_acceleration=L.a_max,
+                                   max_jerk=L.j_max, trajectory_id=f"{tag}-{uuid.uuid4().hex[:8]}")
 
     def _search(self, scene, qa, qb, deadline: float):
         left = deadline - time.perf_counter()
         self._searches += 1
         return plan_joint(scene, qa, qb, max(0.0, left), self.settings.motion_resolution_m,
                           min(self.settings.simplify_s, max(0.0, left)), GRIPPER_WIDTH_MAX,
-                          seed=derive_seed(self._seed, self._searches) % 2**31)
+                          seed=derive_seed(self._seed, self._searches) % 2**31, limits=self.limits)
 
     # -- joint goals ---------------------------------------------------------------------------
 

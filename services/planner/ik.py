@@ -4,7 +4,7 @@ Why this shape. The loop is pinocchio's own IK example: the error is the SE(3) l
 the TCP's pose relative to the target, expressed in the TCP frame, and the step is the damped
 least-squares solution of ``J dq = -err`` with ``J = Jlog6 * J_local``. Damping keeps the step
 bounded near singularities; each step is also clipped to ``MAX_STEP`` rad so the iteration
-never leaps across the joint space, and the joints are clamped to ``[Q_MIN, Q_MAX]`` after
+never leaps across the joint space, and the joints are clamped to the solver's joint range (the Panda's, or a model's: ``limits``) after
 every step, so a returned solution is always inside the limits.
 
 Compiled. The loop runs in services.planner.kinematics (numba), the same arithmetic without the
@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv as _posv  # 6x6 SPD solve: 4x less overhead than np.linalg.solve
 
-from handover.shared.panda import Q_MAX, Q_MIN, load_panda
+from handover.shared.panda import PANDA_LIMITS, Limits, load_panda
 
 MAX_ITERS = 60
 """Newton steps per seed; a converging seed needs 5-15 from a nearby start."""
@@ -50,9 +50,6 @@ LIMIT_MARGIN = 1e-4
 SHOULDER = np.array([0.0, 0.0, 0.333])
 """Joint 2's axis in panda_link0: the centre of the arm's reachable sphere."""
 
-_RANGE = Q_MAX - Q_MIN
-_LO = Q_MIN + LIMIT_MARGIN
-_HI = Q_MAX - LIMIT_MARGIN
 
 
 def _reach() -> float:
@@ -91,8 +88,13 @@ class IKResult:
 class IKSolver:
     """Damped least-squares IK for the TCP. Owns its pinocchio data: one per thread."""
 
-    def __init__(self, n_seeds: int = 6, seed: int = 0, compiled: bool = True):
+    def __init__(self, n_seeds: int = 6, seed: int = 0, compiled: bool = True, limits: Limits = PANDA_LIMITS):
+        """``limits``: the joint range solutions stay in and random seeds are drawn from (the
+        Panda's; a plan for an FR3 passes handover.shared.panda.planning_limits("fr3"))."""
         panda = load_panda()
+        self.q_min, self.q_max = np.asarray(limits.q_min, dtype=float), np.asarray(limits.q_max, dtype=float)
+        self.lo, self.hi = self.q_min + LIMIT_MARGIN, self.q_max - LIMIT_MARGIN
+        self._range = self.q_max - self.q_min
         self._model = panda.model
         self._data = panda.model.createData()
         self._frame = panda.tcp_frame
@@ -115,7 +117,7 @@ class IKSolver:
         Gives up early when the error has not halved in ``STALL_ITERS`` steps (a seed stuck on
         a joint limit or in a local minimum): a fresh seed is cheaper than waiting."""
         model, data, frame = self._model, self._data, self._frame
-        q = np.minimum(np.maximum(q0, _LO), _HI)
+        q = np.minimum(np.maximum(q0, self.lo), self.hi)
         ep = er = math.inf
         best, best_it = math.inf, 0
         for it in range(1, max_iters + 1):
@@ -140,7 +142,7 @@ class IKSolver:
             norm = math.sqrt(dq @ dq)
             if norm > MAX_STEP:
                 dq *= MAX_STEP / norm
-            q = np.minimum(np.maximum(q + dq, _LO), _HI)
+            q = np.minimum(np.maximum(q + dq, self.lo), self.hi)
         return q, ep, er, max_iters
 
     def solve(
@@ -170,9 +172,9 @@ class IKSolver:
         starts = np.empty((n_given + n_random, 7))
         for i, s in enumerate(seeds):
             starts[i] = s
-        if n_random:  # Generator.uniform(Q_MIN, Q_MAX) bit for bit, without its ~8 us of argument handling
-            np.multiply(_RANGE, self._rng.random((n_random, 7)), out=starts[n_given:])
-            starts[n_given:] += Q_MIN
+        if n_random:  # Generator.uniform(q_min, q_max) bit for bit, without its ~8 us of argument handling
+            np.multiply(self._range, self._rng.random((n_random, 7)), out=starts[n_given:])
+            starts[n_given:] += self.q_min
         result = IKResult(False)
         if self.compiled:
             self._solve_compiled(np.ascontiguousarray(T), starts, accept, max_iters, result)
@@ -195,7 +197,7 @@ class IKSolver:
         begin, n = 0, len(starts)
         while begin < n:
             i, q, ep, er, spent, best_p, best_r = self._first_converged(
-                T, starts, begin, max_iters, _LO, _HI, POS_TOL, ROT_TOL, DAMPING, MAX_STEP, STALL_ITERS, *self._chain)
+                T, starts, begin, max_iters, self.lo, self.hi, POS_TOL, ROT_TOL, DAMPING, MAX_STEP, STALL_ITERS, *self._chain)
             result.iterations += spent
             if best_p + best_r < result.position_error + result.rotation_error:
                 result.position_error, result.rotation_error = best_p, best_r

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handover.shared.panda import GRIPPER_WIDTH_MAX, Q_MAX, Q_MIN, CollisionScene, load_panda
+from handover.shared.panda import GRIPPER_WIDTH_MAX, PANDA_LIMITS, CollisionScene, Limits, load_panda
 
 DEFAULT_RESOLUTION_M = 0.01
 """Default bound on any robot point's travel between two collision checks (m)."""
@@ -235,22 +235,23 @@ class JointPlan:
 
 def plan(scene: CollisionScene, q_start, q_goal, time_limit_s: float, resolution_m: float = DEFAULT_RESOLUTION_M,
          simplify_s: float = 0.05, width: float = GRIPPER_WIDTH_MAX, seed: int | None = None,
-         fast: bool | None = None) -> JointPlan:
+         fast: bool | None = None, limits: Limits = PANDA_LIMITS) -> JointPlan:
     """A collision-free joint path from q_start to q_goal, or the reason there is none.
 
     The straight segment is tried first (it is what most handover standoffs need, and costs a
     few hundred checks); otherwise RRT-Connect searches for up to ``time_limit_s`` and the
     solution is shortcut by OMPL's simplifier for up to ``simplify_s``. ``fast`` (default: as
     ``use_fast`` says, else ``FAST_DEFAULT``) searches with the sphere model; the exact meshes
-    judge its path."""
+    judge its path. ``limits``: the joint range the path stays in (the Panda's; a plan for an
+    FR3, handover.shared.panda.planning_limits("fr3"))."""
     if not (isinstance(resolution_m, (int, float)) and math.isfinite(resolution_m) and resolution_m > 0):
         raise ValueError(f"resolution_m must be a positive length in metres, got {resolution_m!r}")
     qs, qg = np.asarray(q_start, dtype=float), np.asarray(q_goal, dtype=float)
     for name, q in (("start", qs), ("goal", qg)):
         if q.shape != (7,) or not np.all(np.isfinite(q)):
             raise ValueError(f"{name} configuration must be 7 finite numbers, got {q.tolist()}")
-        if np.any(q < Q_MIN - 1e-9) or np.any(q > Q_MAX + 1e-9):
-            return JointPlan(False, reason=f"{name} configuration outside the joint limits")
+        if np.any(q < limits.q_min - 1e-9) or np.any(q > limits.q_max + 1e-9):
+            return JointPlan(False, reason=f"{name} configuration outside the joint limits{f' ({limits.label})' if limits.label else ''}")
         if scene.collides(q, width):
             return JointPlan(False, reason=f"{name} configuration in collision")
     t0 = time.perf_counter()
@@ -263,9 +264,9 @@ def plan(scene: CollisionScene, q_start, q_goal, time_limit_s: float, resolution
     if fast and spheres is None:
         STATS.unavailable += 1
     if spheres is None:
-        return _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0)
+        return _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, limits=limits)
     STATS.fast_searches += 1
-    res = _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, spheres)
+    res = _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, spheres, limits)
     if not res.ok or path_free(scene, res.path, resolution_m, width):
         res.fast = res.ok
         return res
@@ -273,7 +274,7 @@ def plan(scene: CollisionScene, q_start, q_goal, time_limit_s: float, resolution
     left = time_limit_s - (time.perf_counter() - t0)
     if left <= 0:
         return JointPlan(False, reason="the exact check refused the fast path and no time was left", plan_s=res.plan_s)
-    return _rrt_connect(scene, qs, qg, left, resolution_m, simplify_s, width, seed, t0)
+    return _rrt_connect(scene, qs, qg, left, resolution_m, simplify_s, width, seed, t0, limits=limits)
 
 
 _SEEDED: list[int] = []
@@ -377,7 +378,8 @@ def _bisection_rank(n: int) -> np.ndarray:
     return rank
 
 
-def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, spheres=None) -> JointPlan:
+def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, seed, t0, spheres=None,
+                 limits: Limits = PANDA_LIMITS) -> JointPlan:
     from ompl import base as ob
     from ompl import geometric as og
     from ompl import util as ou
@@ -387,8 +389,8 @@ def _rrt_connect(scene, qs, qg, time_limit_s, resolution_m, simplify_s, width, s
     space = ob.RealVectorStateSpace(7)
     bounds = ob.RealVectorBounds(7)
     for i in range(7):
-        bounds.setLow(i, float(Q_MIN[i]))
-        bounds.setHigh(i, float(Q_MAX[i]))
+        bounds.setLow(i, float(limits.q_min[i]))
+        bounds.setHigh(i, float(limits.q_max[i]))
     space.setBounds(bounds)
     ss = og.SimpleSetup(space)
     checker = scene.checker(width)

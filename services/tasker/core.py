@@ -131,6 +131,10 @@ class Goal:
     """Where the holding hand's palm was when the goal was adopted (None: not observed)."""
     hand_ref: np.ndarray | None = None
     """The palm position the approach now aims for (``planned_hand`` until re-targeted)."""
+    v_max: np.ndarray = field(default_factory=lambda: V_MAX)
+    a_max: np.ndarray = field(default_factory=lambda: A_MAX)
+    """The joint limits the plan was timed to (``PlanResult.timing_limits``; the Panda's when the
+    reply says none): a re-aimed approach keeps to them, so the arm's driver still takes it."""
 
     def __post_init__(self) -> None:
         self.planned_approach = self.approach
@@ -723,11 +727,13 @@ class Executive:
         u = (t - t[0]) / T
         ramp, dramp = 3 * u ** 2 - 2 * u ** 3, 6 * u * (1 - u) / T
         P2, V2 = P + ramp[:, None] * dq, V + dramp[:, None] * dq
-        # the planned approach may run near Franka's limits: slow the corrected one down (time
-        # scaled by k divides speeds by k and accelerations by k^2) to stay within 90 % of them
+        # the planned approach may run near the arm's limits (those it was timed to): slow the
+        # corrected one down (time scaled by k divides speeds by k and accelerations by k^2) to
+        # stay within 90 % of them
         dt = np.diff(t)[:, None]
-        v_ratio = max(float(np.max(np.abs(V2) / V_MAX)), float(np.max(np.abs(np.diff(P2, axis=0)) / dt / V_MAX)))
-        a_ratio = float(np.max(np.abs(np.diff(V2, axis=0)) / dt / A_MAX))
+        v_max, a_max = g.v_max, g.a_max
+        v_ratio = max(float(np.max(np.abs(V2) / v_max)), float(np.max(np.abs(np.diff(P2, axis=0)) / dt / v_max)))
+        a_ratio = float(np.max(np.abs(np.diff(V2, axis=0)) / dt / a_max))
         k = max(1.0, v_ratio / 0.9, math.sqrt(a_ratio / 0.9))
         g.approach = Trajectory(trajectory_id=f"{a.trajectory_id}-r{self.tick_count}", times=t[0] + (t - t[0]) * k,
                                 positions=P2, velocities=V2 / k)
@@ -914,6 +920,8 @@ class Executive:
         cand = next(c for c in res.candidates if c.index == res.chosen)
         self.goal = Goal(cand, res.trajectory, res.approach, goals.object_position.copy(),
                          pose_matrix(cand.standoff_pose), pose_matrix(cand.grasp_pose), goals.method)
+        if res.timing_limits is not None:
+            self.goal.v_max, self.goal.a_max = np.asarray(res.timing_limits.v_max), np.asarray(res.timing_limits.a_max)
         hand = self.perception.position()
         if hand is not None:
             self.goal.planned_hand = np.asarray(hand, dtype=float).copy()
