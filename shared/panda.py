@@ -483,18 +483,19 @@ class CollisionScene:
         include_self: bool = True,
         cylinders: Sequence[tuple] = (),
     ):
+        self._build(obstacle_shapes(spheres, capsules, boxes, cylinders), include_self)
+
+    def _build(self, shapes: list[tuple[str, coal.CollisionGeometry, np.ndarray]], include_self: bool) -> None:
+        """The arm's collision model with ``shapes`` (obstacle_shapes' output) added, and its
+        pairs: the arm's own (when ``include_self``), then each robot part against each obstacle."""
         panda = load_panda()
         self._model = panda.full_model
-        shapes = obstacle_shapes(spheres, capsules, boxes, cylinders)
         self.names: tuple[str, ...] = tuple(name for name, _, _ in shapes)
         """Obstacle names, spheres, capsules, boxes then cylinders: sphere[i], capsule[i], box[i], cylinder[i]."""
         geom = panda.collision_model.copy()
         if not include_self:
             geom.removeAllCollisionPairs()
-        obstacles = []
-        for name, shape, T in shapes:
-            obj = pin.GeometryObject(name, 0, 0, pin.SE3(T), shape)
-            obstacles.append(geom.addGeometryObject(obj))
+        obstacles = [geom.addGeometryObject(pin.GeometryObject(name, 0, 0, pin.SE3(T), shape)) for name, shape, T in shapes]
         self._self_pairs = len(geom.collisionPairs)
         for i in panda.scene_geometries:
             for j in obstacles:
@@ -503,10 +504,16 @@ class CollisionScene:
         self._data = self._model.createData()
         self._gdata = geom.createData()
         self._broad = pin.BroadPhaseManager_NaiveCollisionManager(self._model, geom, self._gdata)
-        # distances see only robot-obstacle pairs: self-collision is `collides`' business
-        self._ddata = geom.createData()
+
+    @functools.cached_property
+    def _ddata(self):
+        """The distance scratch, made on first use (``min_distance``; the planner never asks,
+        and making it cost ~0.3 ms a scene): robot-obstacle pairs only, self-collision being
+        ``collides``' business."""
+        ddata = self._geom.createData()
         for k in range(self._self_pairs):
-            self._ddata.deactivateCollisionPair(k)
+            ddata.deactivateCollisionPair(k)
+        return ddata
 
     def collides(self, q, width: float = GRIPPER_WIDTH_MAX) -> bool:
         """True when the arm at q, fingers open to `width`, touches an obstacle (or itself)."""

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import coal
-import pinocchio as pin
 
 from handover.shared.geometry import pose_matrix
 from handover.shared.messages import Box, Capsule, Cylinder, Obstacle, Sphere
@@ -152,44 +151,16 @@ def _gripper_table() -> np.ndarray:
 
 class SceneOfShapes(CollisionScene):
     """A CollisionScene built from obstacle_shapes' output, so that one request's scenes share
-    one set of coal shapes, and without the distance scratch until ``min_distance`` asks.
+    one set of coal shapes.
 
     Why: the planner builds two scenes of nearly the same obstacles for every grasp request
     (``full`` and ``grasp``, the latter without the block) and checks the gripper against the
-    same shapes. Each CollisionScene converts the primitives to coal shapes again (~0.2 ms)
-    and makes two geometry data, one of them only for ``min_distance`` (~0.3 ms each), which
-    the planner never calls: a millisecond of a 10-15 ms request (issue 20). The fields and
-    checks are CollisionScene's own (``collides``, ``checker`` and ``min_distance`` are
-    inherited unchanged, and the sphere model reads ``_geom`` and ``_self_pairs`` as
-    before); only the construction differs, and tests/test_planner_speed.py checks that both
-    constructions answer alike. A lazy distance scratch in shared/panda.py's CollisionScene
-    would make the second half of this class unnecessary."""
+    same shapes. Each CollisionScene converts the primitives to coal shapes again (~0.2 ms): a
+    share of a 10-15 ms request (issue 20). Everything else is CollisionScene's own (its
+    construction ``_build``, ``collides``, ``checker``, ``min_distance``)."""
 
     def __init__(self, shapes: list[tuple[str, coal.CollisionGeometry, np.ndarray]], include_self: bool = True):
-        panda = load_panda()
-        self._model = panda.full_model
-        self.names = tuple(name for name, _, _ in shapes)
-        geom = panda.collision_model.copy()
-        if not include_self:
-            geom.removeAllCollisionPairs()
-        obstacles = [geom.addGeometryObject(pin.GeometryObject(name, 0, 0, pin.SE3(T), shape))
-                     for name, shape, T in shapes]
-        self._self_pairs = len(geom.collisionPairs)
-        for i in panda.scene_geometries:
-            for j in obstacles:
-                geom.addCollisionPair(pin.CollisionPair(i, j))
-        self._geom = geom
-        self._data = self._model.createData()
-        self._gdata = geom.createData()
-        self._broad = pin.BroadPhaseManager_NaiveCollisionManager(self._model, geom, self._gdata)
-
-    @functools.cached_property
-    def _ddata(self):
-        """CollisionScene's distance scratch (robot-obstacle pairs only), made on first use."""
-        ddata = self._geom.createData()
-        for k in range(self._self_pairs):
-            ddata.deactivateCollisionPair(k)
-        return ddata
+        self._build(shapes, include_self)
 
 
 class SceneWithout:
