@@ -268,7 +268,10 @@ class TaskerSettings(Section):
         "v (T_r + T_s / 2) <= d - C: the gripper stops short of the hand by C = 3.75 cm after the executive's 0.1 s tick (T_r) "
         "and a 0.3 s stop (T_s; franky-sim's arm stood still 249-279 ms after an e-stop from 2.1 rad/s, `handover franka bench`), the person taken as still",
     )
-    speed_far_m: float = Field(default=0.50, gt=0, le=3, description="beyond this from every perceived hand: no speed cap")
+    speed_far_m: float = Field(
+        default=0.50, gt=0, le=3,
+        description="beyond this from every perceived hand: no speed cap (not beyond speed_near_m: the cap ends 1 mm past it)",
+    )
     speed_near_m_s: float = Field(
         default=0.25, gt=0, le=3,
         description="the speed toward a hand within speed_near_m: ISO 10218-1's reduced speed (250 mm/s), the customary "
@@ -276,8 +279,8 @@ class TaskerSettings(Section):
     )
     speed_far_m_s: float = Field(
         default=1.85, gt=0, le=3,
-        description="the cap at speed_far_m (it rises linearly from speed_near_m_s); beyond, the Panda's own top speed (1.7 m/s) "
-        "is the limit",
+        description="the cap at speed_far_m (it rises linearly from speed_near_m_s; a value under speed_near_m_s is taken as it); "
+        "beyond, the Panda's own top speed (1.7 m/s) is the limit",
     )
     approach_cone_deg: float = Field(default=20.0, gt=0, le=60, description="half angle of the approach region, apex at the grasp")
     approach_reach_m: float = Field(default=0.30, gt=0, le=1, description="the region runs this far back from the grasp (past the standoff)")
@@ -356,15 +359,6 @@ class TaskerSettings(Section):
         default=0.015, gt=0, le=0.2, description="contacts: a sphere inscribed in the palm (half its ~3 cm thickness) at the true palm centre"
     )
     trace_length: int = Field(default=20000, ge=10, le=1_000_000, description="ticks of operator trace kept in memory")
-
-    @model_validator(mode="after")
-    def _speed_ramp(self) -> TaskerSettings:
-        """The speed limit's ramp must rise with the separation: say so at start, not at the first hand."""
-        if self.speed_far_m <= self.speed_near_m:
-            raise ValueError(f"tasker.speed_far_m ({self.speed_far_m}) must exceed tasker.speed_near_m ({self.speed_near_m})")
-        if self.speed_far_m_s < self.speed_near_m_s:
-            raise ValueError(f"tasker.speed_far_m_s ({self.speed_far_m_s}) must be at least tasker.speed_near_m_s ({self.speed_near_m_s})")
-        return self
 
 
 class RobotSimSettings(Section):

@@ -89,13 +89,20 @@ def test_leaving_the_hand_is_not_slowed_and_the_scale_changes_no_faster_than_its
     assert min(scales) < 0.99 and np.abs(np.diff(scales)).max() <= SPEED_RATE * 0.001 + 1e-12
 
 
-def test_a_limit_with_its_ramp_backwards_is_refused():
+def test_a_backwards_ramp_is_refused_as_a_message_and_becomes_a_step_from_settings():
     with pytest.raises(ValidationError, match="far_m"):
         SpeedLimit(points=[(0.5, 0.0, 0.3)], near_m=0.5, far_m=0.1, near_speed_m_s=0.25, far_speed_m_s=1.0)
     with pytest.raises(ValidationError, match="far_speed_m_s"):
         SpeedLimit(points=[(0.5, 0.0, 0.3)], near_m=0.1, far_m=0.5, near_speed_m_s=1.0, far_speed_m_s=0.25)
-    with pytest.raises(ValidationError, match="speed_far_m"):
-        TaskerSettings(speed_near_m=0.6)
+    # settings are valid one by one (the panel's config API takes each): a backwards ramp becomes
+    # a step at speed_near_m in the executive's limit, never a message it cannot send
+    from tests.test_tasker_core import Hand, World as _World
+    from handover.services.planner.core import Planner
+
+    w = _World(Planner(), [Hand()], TaskerSettings(speed_near_m=0.6, speed_far_m=0.2, speed_near_m_s=1.0, speed_far_m_s=0.25))
+    w.run(1.0)
+    lim = w.ex.speed_limit()
+    assert lim is not None and lim.far_m > lim.near_m == 0.6 and lim.far_speed_m_s == lim.near_speed_m_s == 1.0
 
 
 def _robot_sim_run(limit):

@@ -660,8 +660,10 @@ class Executive:
             return None
         if self.T_tcp is not None:
             hands.sort(key=lambda p: float(np.linalg.norm(p - self.T_tcp[:3, 3])))
-        return SpeedLimit(points=[tuple(float(v) for v in p) for p in hands[:8]], near_m=s.speed_near_m, far_m=s.speed_far_m,
-                          near_speed_m_s=s.speed_near_m_s, far_speed_m_s=s.speed_far_m_s)
+        # settings are each valid alone; a ramp they leave backwards becomes a step at speed_near_m
+        far_m, far_v = max(s.speed_far_m, s.speed_near_m + 1e-3), max(s.speed_far_m_s, s.speed_near_m_s)
+        return SpeedLimit(points=[tuple(float(v) for v in p) for p in hands[:8]], near_m=s.speed_near_m, far_m=far_m,
+                          near_speed_m_s=s.speed_near_m_s, far_speed_m_s=far_v)
 
     def perception_fresh(self) -> bool:
         """Some estimate arrived recently (the classifier is alive, even if it sees no hand)."""
