@@ -1,8 +1,11 @@
 """The fault test of issue 13: SIGKILL each service in turn mid-trial, on a recorded feed run
 through every process (``run_feed``), and check what a robotics engineer needs of each death.
 
-The feed is cached_feed("present-on-open-palm", 0) at 12 s: the person holds the block out for
-the whole feed, so trials follow one another (three fit) and there are trials after the restart.
+The feed is cached_feed("present-on-open-palm", 0) at 16 s: the person holds the block out for
+the whole feed, so trials follow one another and there are trials after the restart. (At 12 s,
+two or three fitted until the arm slowed near the hand and the restarted planner loaded its
+compiled kernels: then the planner and panel cases saw one trial, and none after the restart,
+in one run of three.)
 Each case kills its service while the tasker follows a computed plan with most of the trajectory
 still to go (the panel's cases: later, see below), and the launcher restarts it (0.5 s back-off).
 For every case: the launcher restarts the service, a trial that ends after the restart succeeds,
@@ -61,7 +64,7 @@ from tests.test_run import _base_port, _join
 
 PERCEPTION_S = 0.5
 """The reaction bound where the service's death leaves the arm without fresh perception or supervision."""
-FEED_S = 12.0
+FEED_S = 16.0
 WAITING = ("wait for human", "avoid human")
 
 

@@ -145,8 +145,6 @@ class _Run:
     times: np.ndarray
     positions: np.ndarray
     velocities: np.ndarray
-    t0: float
-    """Robot time the first velocity went out."""
     warp: SpeedWarp
     """The plan's clock: slower than the robot's under the speed limit near the person."""
     phase: str = "track"
@@ -157,7 +155,7 @@ class _Run:
     err_n: int = 0
     final_sent: int = 0
     clock: float = 0.0
-    """Robot time the plan's clock was last advanced to."""
+    """Robot time the plan's clock was last advanced to (the first velocity's, at the start)."""
 
     @property
     def duration(self) -> float:
@@ -317,7 +315,7 @@ class FrankaCore:
             traj = cmd.trajectory
             self.counts["trajectories"] += 1
             self._run = _Run(cmd.command_id, traj.trajectory_id, np.asarray(traj.times, dtype=float),
-                             np.asarray(traj.positions, dtype=float), np.asarray(traj.velocities, dtype=float), t0=self.obs.t,
+                             np.asarray(traj.positions, dtype=float), np.asarray(traj.velocities, dtype=float),
                              warp=SpeedWarp.of(traj, self._limit), clock=self.obs.t)
             self._trajectory_id, self._progress = traj.trajectory_id, 0.0
             self.mode = "executing"
