@@ -85,6 +85,18 @@ class IKResult:
     """Newton steps spent over all seeds."""
 
 
+def _take(q: np.ndarray, ep: float, er: float, accept, result: IKResult) -> bool:
+    """A converged solution offered to the caller's ``accept``: kept in ``result`` (True) or
+    its refusal recorded (False). The one rule both solvers' seed loops share."""
+    why = accept(q) if accept is not None else None
+    if why is None:
+        result.ok, result.q = True, q
+        result.position_error, result.rotation_error = ep, er
+        return True
+    result.rejected.append(why)
+    return False
+
+
 class IKSolver:
     """Damped least-squares IK for the TCP. Owns its pinocchio data: one per thread."""
 
@@ -201,14 +213,8 @@ class IKSolver:
             result.iterations += spent
             if best_p + best_r < result.position_error + result.rotation_error:
                 result.position_error, result.rotation_error = best_p, best_r
-            if i >= n:
+            if i >= n or _take(q, ep, er, accept, result):
                 return
-            why = accept(q) if accept is not None else None
-            if why is None:
-                result.ok, result.q = True, q
-                result.position_error, result.rotation_error = ep, er
-                return
-            result.rejected.append(why)
             begin = i + 1
 
     def _solve_reference(self, target: pin.SE3, starts: np.ndarray, accept, max_iters: int, result: IKResult) -> None:
@@ -218,11 +224,5 @@ class IKSolver:
             result.iterations += it
             if ep + er < result.position_error + result.rotation_error:
                 result.position_error, result.rotation_error = ep, er
-            if ep >= POS_TOL or er >= ROT_TOL:
-                continue
-            why = accept(q) if accept is not None else None
-            if why is None:
-                result.ok, result.q = True, q
-                result.position_error, result.rotation_error = ep, er
+            if ep < POS_TOL and er < ROT_TOL and _take(q, ep, er, accept, result):
                 return
-            result.rejected.append(why)
