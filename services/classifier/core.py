@@ -117,7 +117,8 @@ class Classifier:
         R = T_base_cam[:3, :3]
         base = dict(stamp_ns=depth.stamp_ns, cell=depth.cell, source_stamp_ns=depth.stamp_ns)
         if body is None or not body.bodies:
-            return [GraspEstimate(**base, side=s, status="no_hand", reason="the body tracker sees no body") for s in SIDES]
+            why = "no body frame near this depth frame's stamp" if body is None else "the body tracker sees no body"
+            return [GraspEstimate(**base, side=s, status="no_hand", reason=why) for s in SIDES]
 
         out: list[GraspEstimate | None] = []
         pending: list[tuple[int, dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []

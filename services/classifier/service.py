@@ -3,8 +3,10 @@
 It always works on the newest depth frame (a ring of depth 1; frames it could not get to are
 counted as dropped, never queued), pairs it with the body frame of the nearest stamp (within
 ``classifier.max_body_skew_s``; the tracker's frame may arrive a moment after the image), and
-publishes the core's estimates. Status detail: processed frames, dropped frames, latency
-percentiles of crop + inference, and the model's file and hash. Without a usable model the
+publishes the core's estimates. A frame that comes a moment before the camera's first info
+waits for it as briefly; one that finds none is counted (``no_camera_info``), never lost
+silently. Status detail: processed frames, dropped frames, latency percentiles of crop +
+inference, and the model's file and hash. Without a usable model the
 service says why in its state and publishes nothing: no model, no estimates, no guesses.
 """
 
@@ -24,6 +26,7 @@ from handover.shared.telemetry import open_telemetry
 
 NAME = "classifier"
 BODY_WAIT_S = 0.02
+"""How long a frame waits for its body frame, or for the camera's first info (each its own topic)."""
 log = logging.getLogger("handover.classifier")
 
 
@@ -50,7 +53,7 @@ def setup(ctx: ServiceContext):
     bodies: deque[BodyFrame] = deque(maxlen=32)
     ctx.bus.subscribe(topics.BODY, bodies.append)
     latencies: deque[float] = deque(maxlen=600)
-    counts = {"frames": 0, "estimates": 0}
+    counts = {"frames": 0, "estimates": 0, "no_camera_info": 0}
 
     def detail() -> dict:
         return {
@@ -59,6 +62,7 @@ def setup(ctx: ServiceContext):
             "frames": counts["frames"],
             "estimates": counts["estimates"],
             "dropped_frames": depth.dropped,
+            "no_camera_info": counts["no_camera_info"],
             **percentiles_ms("latency", latencies, digits=3),
         }
 
@@ -70,8 +74,9 @@ def setup(ctx: ServiceContext):
             frame = depth.take(timeout=0.1)
             if frame is None:
                 continue
-            cam = info.get()
+            cam = info.get() or info.take(timeout=BODY_WAIT_S)
             if cam is None:
+                counts["no_camera_info"] += 1
                 ctx.state = "waiting for camera info"
                 continue
             body = _nearest(bodies, frame.stamp_ns, cfg.max_body_skew_s)
