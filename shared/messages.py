@@ -302,6 +302,19 @@ PlanKind = Literal["grasp", "drop", "joint"]
 CandidateOutcomeName = Literal["ok", "no_ik", "in_collision", "occludes_camera", "plan_failed", "not_tried"]
 
 
+class KeepOut(Model):
+    """The executive's rule for backing off (handover.shared.approach_region): a TCP within
+    ``radius_m`` of any of ``hands`` outside the chosen candidate's approach region makes it back
+    off home. The planner refuses paths to the standoff that break it."""
+
+    hands: list[Vec3] = Field(max_length=8, description="the hands the executive sees, panda_link0")
+    radius_m: float = Field(gt=0, le=1, description="the executive's too_close_m")
+    cone_deg: float = Field(gt=0, le=60)
+    reach_m: float = Field(gt=0, le=1)
+    slack_m: float = Field(ge=0, le=0.2)
+    angle_deg: float = Field(gt=0, le=90)
+
+
 class PlanRequest(Message):
     """Ask the planner for a motion. ``grasp``: the ten candidates around the class's canonical
     grasp at ``object_pose``; ``drop``: to the drop configuration; ``joint``: to ``q_goal``."""
@@ -318,6 +331,8 @@ class PlanRequest(Message):
     camera_position: Vec3 | None = Field(default=None, description="the camera's optical centre, panda_link0 (for line of sight)")
     q_goal: tuple[float, float, float, float, float, float, float] | None = None
     obstacles: list[Obstacle] = Field(default_factory=list)
+    keep_out: KeepOut | None = Field(default=None, description="grasp requests: the executive's back-off rule, which "
+                                     "the path to the standoff must keep (None: no such rule)")
     time_budget_s: float = Field(default=1.0, gt=0, le=30)
 
     @model_validator(mode="after")

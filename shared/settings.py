@@ -191,6 +191,11 @@ class PlannerSettings(Section):
         default=0.12, ge=0, le=0.3,
         description="the path to the standoff ends with this much straight line along the approach axis (0: none); see planner.core",
     )
+    keep_out_tries: int = Field(
+        default=1, ge=0, le=10,
+        description="searches per grasp candidate for a path to the standoff that keeps the request's keep_out (the "
+        "executive's back-off rule, handover.shared.approach_region) before the candidate is refused; 0: ignore keep_out",
+    )
     padding_m: float = Field(default=0.005, ge=0, le=0.1, description="added to every obstacle but the block")
     leave_m: float = Field(
         default=0.15, ge=0, le=0.4,

@@ -218,8 +218,15 @@ def test_the_widened_set_is_tried_only_when_the_ten_fail_and_stops_at_the_first_
     res = planner.plan(handover_request(rng, "pinch-top", height=0.25))
     assert res.ok and len(res.candidates) == 10 and res.chosen < 10
     # a lifting block 20 cm over the table: every one of the ten, from below, ends in the table
-    # or the hand; the widened set finds one, and nothing after it is evaluated
-    res = planner.plan(handover_request(rng, "lifting", height=0.20))
+    # or the hand; the widened set finds one, and nothing after it is evaluated. (Every path to
+    # the widened candidates that are feasible here swings within 20 cm of the palm outside
+    # their approach: with the executive's keep-out the request is refused for it, and without
+    # it the widening itself is what this test looks at.)
+    req = handover_request(rng, "lifting", height=0.20)
+    kept = planner.plan(req)
+    assert not kept.ok and any(c.outcome == "plan_failed" and "passes within 0.20 m of a hand" in c.detail
+                               for c in kept.candidates)
+    res = planner.plan(req.model_copy(update={"keep_out": None}))
     assert res.ok, res.error
     ten = [c for c in res.candidates if c.index < 10]
     assert len(ten) == 10 and all(c.outcome != "ok" or "chosen" not in c.detail for c in ten)

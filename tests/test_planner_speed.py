@@ -279,8 +279,10 @@ def test_grasp_plans_with_the_compiled_ik_are_the_reference_ik_s():
     """Twenty handover scenes planned twice, once with pinocchio's IK loop: the same candidates
     feasible for the same reasons, the same one chosen, the same goal configurations."""
     rng = np.random.default_rng(8)
+    # without the executive's keep-out: its verdict is on searched paths, and which candidate a
+    # search reaches first turns on the last bits of the IK (here the IK alone is compared)
     requests = [handover_request(rng, HOLDING_CLASSES[i % len(HOLDING_CLASSES)], request_id=f"speed{i}")
-                for i in range(20)]
+                .model_copy(update={"keep_out": None}) for i in range(20)]
     fast, slow = Planner(PlannerSettings(seed=0)), Planner(PlannerSettings(seed=0))
     slow.ik = IKSolver(slow.settings.ik_seeds, slow.settings.seed, compiled=False)
     planned = 0

@@ -14,6 +14,10 @@ A request, by kind:
   ``settings.widen``), the widened set (candidates.widened_poses: steeper and sideways tilts,
   small turns, the short standoff), best first, each evaluated and planned in turn until the
   first succeeds: it costs nothing when the ten suffice, and stops as soon as one plans.
+  With the request's ``keep_out`` (the executive's back-off rule, handover.shared.approach_region),
+  a path to the standoff that takes the TCP within ``keep_out.radius_m`` of a hand outside the
+  candidate's approach region refuses the candidate after ``settings.keep_out_tries`` searches
+  (1 by default): the executive would back off from such a path part way along it.
   ``trajectory`` goes to the standoff, ``approach`` from there to the grasp. The others keep
   their outcome (``ok``: feasible, not needed). The block's size is ``object_size`` when the
   request has one (it also resizes the obstacle named block), else that obstacle's, else a
@@ -57,6 +61,7 @@ from handover.services.planner.candidates import (
     widened_candidates,
 )
 from handover.services.planner.ik import IKSolver
+from handover.services.planner.kinematics import tcp_pose
 from handover.services.planner.leave import leave_line
 from handover.services.planner.rrt import plan as plan_joint
 from handover.services.planner.scene import (
@@ -67,8 +72,9 @@ from handover.services.planner.scene import (
     obstacle_center,
     with_block_size,
 )
+from handover.shared.approach_region import breaks_keep_out_many
 from handover.shared.geometry import pose_matrix
-from handover.shared.messages import Box, PlanFailure, PlanRequest, PlanResult, TimingLimits
+from handover.shared.messages import Box, KeepOut, PlanFailure, PlanRequest, PlanResult, TimingLimits
 from handover.shared.panda import GRIPPER_WIDTH_MAX, planning_limits
 from handover.shared.seeding import derive_seed
 from handover.shared.settings import PlannerSettings
@@ -263,7 +269,7 @@ class Planner:
             return time.perf_counter() >= deadline
 
         cands = feasible_goals(base, q_start, self.ik, scene, s.standoff_m, deadline=over, block=block)
-        plan = _Search(self, scene, q_start, deadline)
+        plan = _Search(self, scene, q_start, deadline, request.keep_out)
         plan.offer(sorted((c for c in cands if c.feasible), key=lambda c: c.distance))
         plan.finish()
         if plan.chosen is None and s.widen and not over():
@@ -309,8 +315,9 @@ class _Search:
     could be: entering the cone from outside the hand's 20 cm zone is worth more than the
     nearer goal."""
 
-    def __init__(self, planner: Planner, scene, q_start: np.ndarray, deadline: float):
+    def __init__(self, planner: Planner, scene, q_start: np.ndarray, deadline: float, keep_out: KeepOut | None = None):
         self.p, self.scene, self.q_start, self.deadline = planner, scene, q_start, deadline
+        self.keep_out = keep_out
         self.chosen: Candidate | None = None
         self.to_standoff = self.approach = None
         self.unled: list[tuple[Candidate, np.ndarray]] = []
@@ -323,12 +330,25 @@ class _Search:
 
     def _search(self, cand: Candidate, ap: np.ndarray, led: tuple[np.ndarray, float] | None) -> bool:
         lead = None if led is None else led[0]
-        res = self.p._search(self.scene.full, self.q_start, cand.q_standoff if lead is None else lead[0], self.deadline)
-        if not res.ok:
-            cand.outcome, cand.detail = "plan_failed", res.reason
-            return False
+        tries = self.p.settings.keep_out_tries if self.keep_out is not None else 0
+        for attempt in range(max(1, tries)):
+            res = self.p._search(self.scene.full, self.q_start, cand.q_standoff if lead is None else lead[0], self.deadline)
+            if not res.ok:
+                cand.outcome, cand.detail = "plan_failed", res.reason
+                return False
+            path = res.path if lead is None else np.vstack([res.path, lead[1:]])
+            if tries == 0 or keeps_out(path, self.keep_out, cand):
+                break
+            if attempt < tries - 1 and self._spent(cand):  # the budget is gone: not_tried, says _spent
+                return False
+            if attempt == tries - 1:
+                cand.outcome = "plan_failed"
+                found = "the path" if tries == 1 else f"every path ({tries})"
+                cand.detail = (f"{found} to the standoff passes within {self.keep_out.radius_m:.2f} m of a hand outside "
+                               "the approach region, where the executive backs off")
+                return False
         self.chosen, self.approach = cand, ap
-        self.to_standoff = res.path if lead is None else np.vstack([res.path, lead[1:]])
+        self.to_standoff = path
         cand.detail = "chosen" + (" (straight line)" if res.direct else f" (RRT-Connect, {len(res.path)} waypoints)") \
             + ("" if led is None else f", then {led[1]:.2f} m straight in along the approach")
         return True
@@ -356,6 +376,29 @@ class _Search:
             if self.chosen is None and not self._spent(cand):
                 self._search(cand, ap, None)
         self.unled = []
+
+
+KEEP_OUT_STEP_RAD = 0.02
+"""Joint step (rad, largest joint) between the TCP positions a path's keep-out check tests: about
+2 cm of TCP travel at the Panda's reach, against a 20 cm zone."""
+
+
+def keeps_out(path: np.ndarray, keep_out: KeepOut, cand: Candidate) -> bool:
+    """The joint path never takes the TCP where the executive would back off
+    (handover.shared.approach_region) from the candidate's standoff and grasp. Where the path
+    starts in such a place (the robot is there already), only its later return to one counts."""
+    hands = np.asarray(keep_out.hands, dtype=float).reshape(-1, 3)
+    if len(hands) == 0:
+        return True
+    qs = []
+    for qa, qb in zip(path[:-1], path[1:]):
+        n = max(1, int(np.ceil(float(np.max(np.abs(qb - qa))) / KEEP_OUT_STEP_RAD)))
+        qs.append(qa + (np.arange(n) / n)[:, None] * (qb - qa))
+    T = np.stack([tcp_pose(q) for q in np.vstack(qs)])
+    bad = breaks_keep_out_many(T[:, :3, 3], T[:, :3, 2], hands, keep_out.radius_m, cand.standoff[:3, 3],
+                               cand.grasp[:3, 3], keep_out.cone_deg, keep_out.reach_m, keep_out.slack_m, keep_out.angle_deg)
+    left = np.flatnonzero(~bad)
+    return len(left) == 0 or not bad[left[0]:].any()
 
 
 def _shallower(base: np.ndarray, block: tuple[np.ndarray, np.ndarray] | None, T_obj: np.ndarray) -> float:

@@ -5,8 +5,9 @@ the block (a 4 cm box, or ``block_size``), the hand as spheres on the side of th
 class's canonical grasp does not come from (opposite handover.shared.taxonomy's approach: the
 gripper meets the side the fingers leave free), the forearm and
 upper arm as capsules up to the shoulder, the torso as a capsule and the head as a sphere
-where a person across the table stands, and the camera as a small box to the robot's left
-looking at the hand. The wrist frame follows handover.shared.taxonomy (x distal, z palmar); the person
+where a person across the table stands, the camera as a small box to the robot's left looking
+at the hand, and the executive's keep-out around the palm (``keep_out``, the tasker's
+defaults). The wrist frame follows handover.shared.taxonomy (x distal, z palmar); the person
 reaches towards the robot (-x of panda_link0), and the block sits over the table within the
 arm's comfortable reach (x 0.45-0.70 m, y -0.25-0.30 m, z 0.20-0.45 m).
 """
@@ -20,7 +21,8 @@ import numpy as np
 from handover.services.planner.geometry import rot_x, rot_z
 from handover.shared.geometry import matrix_pose
 from handover.shared import taxonomy
-from handover.shared.messages import Box, Capsule, PlanRequest, Pose, Sphere
+from handover.shared.messages import Box, Capsule, KeepOut, PlanRequest, Pose, Sphere
+from handover.shared.settings import TaskerSettings
 
 TABLE_TOP = 0.0
 """The robot stands on the table: its top is panda_link0's z = 0."""
@@ -87,7 +89,12 @@ def handover_request(rng: np.random.Generator, label: str = "on-open-palm", meth
     T_cam[:3, 3] = CAMERA_POSITION
     obstacles.append(Box(name="camera", pose=matrix_pose(T_cam), size=(0.1, 0.1, 0.05)))
     q = Q_HOME if q_start is None else q_start
+    # the executive's back-off rule around the palm, as the tasker sends it (shared.approach_region)
+    ts = TaskerSettings()
+    keep_out = KeepOut(hands=[tuple(wrist + Rw @ np.array([0.07, 0.0, 0.0]))], radius_m=ts.too_close_m,
+                       cone_deg=ts.approach_cone_deg, reach_m=ts.approach_reach_m, slack_m=ts.approach_slack_m,
+                       angle_deg=ts.approach_angle_deg)
     return PlanRequest(stamp_ns=0, request_id=request_id, kind="grasp", q_start=tuple(float(v) for v in q),
                        method=method, label=label, object_pose=matrix_pose(T_block),
                        hand_pose=Pose(**matrix_pose(T_wrist).model_dump()), obstacles=obstacles,
-                       time_budget_s=budget_s, object_size=None if block_size is None else size)
+                       time_budget_s=budget_s, object_size=None if block_size is None else size, keep_out=keep_out)

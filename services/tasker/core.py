@@ -40,6 +40,7 @@ from handover.services.tasker.operators import MEMORY, OPERATORS, PREDICATES
 from handover.services.tasker.perception import Perception, Seen
 from handover.services.tasker.rlds import Executor, Status
 from handover.services.tasker.trial import Trial
+from handover.shared.approach_region import in_region
 from handover.shared.geometry import matrix_pose, pose_matrix
 from handover.shared.messages import (
     BodyFrame,
@@ -47,6 +48,7 @@ from handover.shared.messages import (
     CandidateOutcome,
     Control,
     GraspEstimate,
+    KeepOut,
     Message,
     PlanRequest,
     PlanResult,
@@ -494,22 +496,12 @@ class Executive:
         outside the approach region" and Avoid human would fire on every approach. Lined up on
         the approach (inside this longer cone) the robot is approaching, not colliding; a hand
         that moves at the robot moves the block, which invalidates the goal, and then the
-        robot is no longer in any approach region."""
+        robot is no longer in any approach region. The rule lives in
+        handover.shared.approach_region; every grasp request carries it (``keep_out``), and the
+        planner returns no path to the standoff that breaks it."""
         s = self.s
-        a, b = g.T_standoff[:3, 3], g.T_grasp[:3, 3]
-        axis = b - a
-        length = float(np.linalg.norm(axis))
-        if length < 1e-6:
-            return False
-        u = axis / length
-        d = self.T_tcp[:3, 3] - b  # from the apex
-        back = -float(d @ u)  # distance back from the grasp along the axis
-        if not -s.approach_slack_m <= back <= max(s.approach_reach_m, length) + s.approach_slack_m:
-            return False
-        radial = float(np.linalg.norm(d + back * u))
-        if radial > max(0.0, back) * math.tan(math.radians(s.approach_cone_deg)) + s.approach_slack_m:
-            return False
-        return float(self.T_tcp[:3, 2] @ u) >= math.cos(math.radians(s.approach_angle_deg))
+        return in_region(self.T_tcp[:3, 3], self.T_tcp[:3, 2], g.T_standoff[:3, 3], g.T_grasp[:3, 3],
+                         s.approach_cone_deg, s.approach_reach_m, s.approach_slack_m, s.approach_angle_deg)
 
     # == trials ==================================================================================
 
@@ -895,9 +887,13 @@ class Executive:
             return
         obstacles = scene.obstacles(self.s, self._body(), self.obs.camera, T_obj, object_size=self.object_size,
                                     hand_points=self.hand_points)
-        self._request("grasp", self.s.plan_budget_s, T_obj[:3, 3].copy(), kind="grasp", method=self.method,
+        s = self.s
+        keep_out = KeepOut(hands=[tuple(float(v) for v in h) for h in self.perception.hands(self.obs.camera)][:8],
+                           radius_m=s.too_close_m, cone_deg=s.approach_cone_deg, reach_m=s.approach_reach_m,
+                           slack_m=s.approach_slack_m, angle_deg=s.approach_angle_deg)
+        self._request("grasp", s.plan_budget_s, T_obj[:3, 3].copy(), kind="grasp", method=self.method,
                       label=est.label, side=est.side, object_pose=matrix_pose(T_obj), hand_pose=est.hand_pose,
-                      object_size=self.object_size, obstacles=obstacles)
+                      object_size=self.object_size, obstacles=obstacles, keep_out=keep_out)
         self.trial_event("plan_requested")
 
     def receive_goals(self, reply: PlanReply, tries: int) -> bool:
