@@ -61,7 +61,6 @@ from handover.services.planner.candidates import (
     widened_candidates,
 )
 from handover.services.planner.ik import IKSolver
-from handover.services.planner.kinematics import tcp_pose
 from handover.services.planner.leave import leave_line
 from handover.services.planner.rrt import plan as plan_joint
 from handover.services.planner.scene import (
@@ -387,6 +386,8 @@ def keeps_out(path: np.ndarray, keep_out: KeepOut, cand: Candidate) -> bool:
     """The joint path never takes the TCP where the executive would back off
     (handover.shared.approach_region) from the candidate's standoff and grasp. Where the path
     starts in such a place (the robot is there already), only its later return to one counts."""
+    from handover.services.planner.kinematics import tcp_pose  # here: importing the planner must not load numba
+
     hands = np.asarray(keep_out.hands, dtype=float).reshape(-1, 3)
     if len(hands) == 0:
         return True
