@@ -17,8 +17,20 @@ Pure numpy: positions in panda_link0, metres.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
+
+from handover.shared.messages import KeepOut
+from handover.shared.settings import TaskerSettings
+
+
+def keep_out(hands: Iterable, s: TaskerSettings) -> KeepOut:
+    """The rule as grasp requests carry it: these hands (panda_link0; at most 8), the
+    executive's ``too_close_m`` and its approach region's settings."""
+    return KeepOut(hands=[tuple(float(v) for v in h) for h in hands][:8], radius_m=s.too_close_m,
+                   cone_deg=s.approach_cone_deg, reach_m=s.approach_reach_m, slack_m=s.approach_slack_m,
+                   angle_deg=s.approach_angle_deg)
 
 
 def _region_many(p: np.ndarray, z: np.ndarray, standoff: np.ndarray, grasp: np.ndarray, cone_deg: float,

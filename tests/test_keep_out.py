@@ -40,12 +40,8 @@ def test_the_rule_is_near_a_hand_and_outside_the_region():
 
 def _breaks(res, ko: KeepOut) -> bool:
     cand = next(c for c in res.candidates if c.index == res.chosen)
-
-    class C:  # keeps_out reads the candidate's standoff and grasp poses
-        standoff, grasp = np.eye(4), np.eye(4)
-
-    C.standoff[:3, 3], C.grasp[:3, 3] = cand.standoff_pose.position, cand.grasp_pose.position
-    return not keeps_out(res.trajectory.positions, ko, C)
+    return not keeps_out(res.trajectory.positions, ko, np.array(cand.standoff_pose.position),
+                         np.array(cand.grasp_pose.position))
 
 
 def test_grasp_paths_keep_the_executives_rule_and_without_it_some_do_not():
@@ -71,15 +67,11 @@ def test_a_path_that_starts_near_the_hand_may_leave_but_not_come_back():
     q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.785])
     q1 = q0 + np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     p0 = tcp_pose(q0)[:3, 3]
-
-    class C:
-        standoff, grasp = np.eye(4), np.eye(4)
-
-    C.standoff[:3, 3], C.grasp[:3, 3] = p0 + [0.0, 0.0, 0.5], p0 + [0.0, 0.0, 0.6]  # the region is far away
+    C = (p0 + [0.0, 0.0, 0.5], p0 + [0.0, 0.0, 0.6])  # standoff and grasp: the region is far away
     ko = KeepOut(hands=[tuple(p0 + [0.0, 0.0, 0.05])], radius_m=0.2, **REGION)
-    assert keeps_out(np.stack([q0, q1]), ko, C)  # leaves the zone it started in
-    assert not keeps_out(np.stack([q0, q1, q0]), ko, C)  # and comes back: the executive would back off
-    assert keeps_out(np.stack([q1, q1 + [0.3, 0, 0, 0, 0, 0, 0]]), ko, C)  # never near
+    assert keeps_out(np.stack([q0, q1]), ko, *C)  # leaves the zone it started in
+    assert not keeps_out(np.stack([q0, q1, q0]), ko, *C)  # and comes back: the executive would back off
+    assert keeps_out(np.stack([q1, q1 + [0.3, 0, 0, 0, 0, 0, 0]]), ko, *C)  # never near
 
 
 def test_the_executive_sends_its_rule_with_every_grasp_request():

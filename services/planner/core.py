@@ -336,7 +336,7 @@ class _Search:
                 cand.outcome, cand.detail = "plan_failed", res.reason
                 return False
             path = res.path if lead is None else np.vstack([res.path, lead[1:]])
-            if tries == 0 or keeps_out(path, self.keep_out, cand):
+            if tries == 0 or keeps_out(path, self.keep_out, cand.standoff[:3, 3], cand.grasp[:3, 3]):
                 break
             if attempt < tries - 1 and self._spent(cand):  # the budget is gone: not_tried, says _spent
                 return False
@@ -382,9 +382,9 @@ KEEP_OUT_STEP_RAD = 0.02
 2 cm of TCP travel at the Panda's reach, against a 20 cm zone."""
 
 
-def keeps_out(path: np.ndarray, keep_out: KeepOut, cand: Candidate) -> bool:
+def keeps_out(path: np.ndarray, keep_out: KeepOut, standoff: np.ndarray, grasp: np.ndarray) -> bool:
     """The joint path never takes the TCP where the executive would back off
-    (handover.shared.approach_region) from the candidate's standoff and grasp. Where the path
+    (handover.shared.approach_region) from a candidate with these standoff and grasp positions. Where the path
     starts in such a place (the robot is there already), only its later return to one counts."""
     from handover.services.planner.kinematics import tcp_pose  # here: importing the planner must not load numba
 
@@ -396,8 +396,8 @@ def keeps_out(path: np.ndarray, keep_out: KeepOut, cand: Candidate) -> bool:
         n = max(1, int(np.ceil(float(np.max(np.abs(qb - qa))) / KEEP_OUT_STEP_RAD)))
         qs.append(qa + (np.arange(n) / n)[:, None] * (qb - qa))
     T = np.stack([tcp_pose(q) for q in np.vstack(qs)])
-    bad = breaks_keep_out_many(T[:, :3, 3], T[:, :3, 2], hands, keep_out.radius_m, cand.standoff[:3, 3],
-                               cand.grasp[:3, 3], keep_out.cone_deg, keep_out.reach_m, keep_out.slack_m, keep_out.angle_deg)
+    bad = breaks_keep_out_many(T[:, :3, 3], T[:, :3, 2], hands, keep_out.radius_m, standoff,
+                               grasp, keep_out.cone_deg, keep_out.reach_m, keep_out.slack_m, keep_out.angle_deg)
     left = np.flatnonzero(~bad)
     return len(left) == 0 or not bad[left[0]:].any()
 

@@ -21,7 +21,8 @@ import numpy as np
 from handover.services.planner.geometry import rot_x, rot_z
 from handover.shared.geometry import matrix_pose
 from handover.shared import taxonomy
-from handover.shared.messages import Box, Capsule, KeepOut, PlanRequest, Pose, Sphere
+from handover.shared.approach_region import keep_out
+from handover.shared.messages import Box, Capsule, PlanRequest, Pose, Sphere
 from handover.shared.settings import TaskerSettings
 
 TABLE_TOP = 0.0
@@ -90,11 +91,8 @@ def handover_request(rng: np.random.Generator, label: str = "on-open-palm", meth
     obstacles.append(Box(name="camera", pose=matrix_pose(T_cam), size=(0.1, 0.1, 0.05)))
     q = Q_HOME if q_start is None else q_start
     # the executive's back-off rule around the palm, as the tasker sends it (shared.approach_region)
-    ts = TaskerSettings()
-    keep_out = KeepOut(hands=[tuple(wrist + Rw @ np.array([0.07, 0.0, 0.0]))], radius_m=ts.too_close_m,
-                       cone_deg=ts.approach_cone_deg, reach_m=ts.approach_reach_m, slack_m=ts.approach_slack_m,
-                       angle_deg=ts.approach_angle_deg)
+    rule = keep_out([wrist + Rw @ np.array([0.07, 0.0, 0.0])], TaskerSettings())
     return PlanRequest(stamp_ns=0, request_id=request_id, kind="grasp", q_start=tuple(float(v) for v in q),
                        method=method, label=label, object_pose=matrix_pose(T_block),
                        hand_pose=Pose(**matrix_pose(T_wrist).model_dump()), obstacles=obstacles,
-                       time_budget_s=budget_s, object_size=None if block_size is None else size, keep_out=keep_out)
+                       time_budget_s=budget_s, object_size=None if block_size is None else size, keep_out=rule)

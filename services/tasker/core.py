@@ -40,7 +40,7 @@ from handover.services.tasker.operators import MEMORY, OPERATORS, PREDICATES
 from handover.services.tasker.perception import Perception, Seen
 from handover.services.tasker.rlds import Executor, Status
 from handover.services.tasker.trial import Trial
-from handover.shared.approach_region import in_region
+from handover.shared.approach_region import in_region, keep_out
 from handover.shared.geometry import matrix_pose, pose_matrix
 from handover.shared.messages import (
     BodyFrame,
@@ -48,7 +48,6 @@ from handover.shared.messages import (
     CandidateOutcome,
     Control,
     GraspEstimate,
-    KeepOut,
     Message,
     PlanRequest,
     PlanResult,
@@ -887,13 +886,10 @@ class Executive:
             return
         obstacles = scene.obstacles(self.s, self._body(), self.obs.camera, T_obj, object_size=self.object_size,
                                     hand_points=self.hand_points)
-        s = self.s
-        keep_out = KeepOut(hands=[tuple(float(v) for v in h) for h in self.perception.hands(self.obs.camera)][:8],
-                           radius_m=s.too_close_m, cone_deg=s.approach_cone_deg, reach_m=s.approach_reach_m,
-                           slack_m=s.approach_slack_m, angle_deg=s.approach_angle_deg)
-        self._request("grasp", s.plan_budget_s, T_obj[:3, 3].copy(), kind="grasp", method=self.method,
+        self._request("grasp", self.s.plan_budget_s, T_obj[:3, 3].copy(), kind="grasp", method=self.method,
                       label=est.label, side=est.side, object_pose=matrix_pose(T_obj), hand_pose=est.hand_pose,
-                      object_size=self.object_size, obstacles=obstacles, keep_out=keep_out)
+                      object_size=self.object_size, obstacles=obstacles,
+                      keep_out=keep_out(self.perception.hands(self.obs.camera), self.s))
         self.trial_event("plan_requested")
 
     def receive_goals(self, reply: PlanReply, tries: int) -> bool:
