@@ -212,8 +212,9 @@ def bench(
 ) -> None:
     """Crop + inference per frame on one thread, throughput on two cores, onnxruntime vs eager torch.
 
-    Targets: p50 <= 10 ms per frame, >= 90 frames/s on two cores, onnxruntime >= 1.5x torch at
-    batch 1 and >= 2.5x at batch 8, depth frame -> estimate over the bus p99 <= 30 ms.
+    Targets: p50 <= 10 ms per frame, the crop alone p50 <= 1 ms per hand, >= 90 frames/s on two
+    cores, onnxruntime >= 1.5x torch at batch 1 and >= 2.5x at batch 8, depth frame -> estimate
+    over the bus p99 <= 30 ms.
     """
     from handover.services.classifier import bench as b
     from handover.services.classifier.model import DEFAULT_MODEL
@@ -226,6 +227,9 @@ def bench(
     t.add_column("figure"), t.add_column("value"), t.add_column("target")
     t.add_row("crop + inference p50, one thread", f"{r['one_thread']['p50_ms']:.2f} ms / frame", "<= 10 ms")
     t.add_row("crop + inference p99, one thread", f"{r['one_thread']['p99_ms']:.2f} ms / frame", "")
+    c = r["crop"]
+    t.add_row("crop alone, one thread", "no hand cut" if c["p50_ms_per_hand"] is None else
+              f"p50 {c['p50_ms_per_hand']:.2f} ms, p99 {c['p99_ms_per_hand']:.2f} ms / hand", "p50 <= 1 ms")
     t.add_row("throughput, two cores", f"{r['two_cores']['frames_per_s']:.0f} frames/s", ">= 90")
     bus = r["bus"]
     t.add_row("depth published -> estimate received (bus)", f"p50 {bus['p50_ms']:.1f} ms, p99 {bus['p99_ms']:.1f} ms ({bus['answered']}/{bus['frames']})", "p99 <= 30 ms")

@@ -144,3 +144,14 @@ def test_the_held_block_is_measured_on_the_recording(frames):
     off = Classifier(GraspModel.load(DEFAULT_MODEL), ClassifierSettings(measure_block=False))
     right = {e.side: e for e in off.classify(seq[0][DepthFrame], seq[0][BodyFrame], info)}["right"]
     assert right.status == "ok" and right.object_pose is None and right.object_size is None
+
+
+def test_the_bench_worker_times_the_whole_frame_and_the_crop_alone():
+    """`handover classifier bench`'s one-thread worker on the real path: a time per frame for
+    crop + inference, and one per hand cut for the crop alone (its ``crop`` figure)."""
+    from handover.services.classifier.bench import worker_frames
+
+    out = worker_frames(str(DEFAULT_MODEL), str(FEED), 12)
+    assert len(out["times_ms"]) == 12 and min(out["times_ms"]) > 0
+    assert len(out["crop_ms_per_hand"]) == 12 and min(out["crop_ms_per_hand"]) > 0
+    assert np.median(out["crop_ms_per_hand"]) < np.median(out["times_ms"])  # a part of the frame's work

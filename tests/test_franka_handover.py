@@ -17,8 +17,14 @@ for the planner alike (``franka.model`` and ``planner.robot_model``: the planner
 FR3's joint range and times its plans to the FR3's limits, so the driver, which checks them
 against those, takes every one; the test checks the arm stayed within the FR3's range); franky-sim's wrist hums at about 0.09
 rad/s while it holds a pose, so the driver and the executive count 0.15 rad/s as standing
-still; and the feed holds the block out for longer (16 s in all, against 7.5 s), as franky-sim on two busy
-cores runs slower than real time and the arm's motions stretch with it.
+still; and the feed holds the block out for longer (48 s in all, against 7.5 s), as franky-sim on two busy
+cores runs slower than real time and the arm's motions stretch with it, and as the simulated body
+tracker misplaces the hand by a few centimetres now and then (world/tracker.py; in this feed first
+at 7.9 s), which stops a final approach under way (the executive's watch rule) and
+costs a retreat home and another approach. On a slow machine franky-sim ran at 0.3-0.6x real
+time, an approach from home took 6-8 s, and the first handover took 13-36 s of feed (at 16 s,
+and now and then at 28 s, the feed ran out during a later approach, and the executive, rightly,
+would not move on a person it no longer saw).
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ from tests.conftest import free_port_block
 from tests.test_run import _join  # a session on the run's router, once the launcher has opened it
 
 LOOP = ("planner", "classifier", "franka", "tasker")
-FEED_S = 16.0
+FEED_S = 48.0
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -71,16 +77,24 @@ def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monk
         states: list[tuple[float, object]] = []
         commands: list = []
         status: dict = {}
+        notes: list[tuple[float, str]] = []  # the executive's story, a line per change (what a failure shows)
+
+        def note(s) -> None:
+            said = f"{s.operator}: {s.note}"
+            if not notes or notes[-1][1] != said:
+                notes.append((time.monotonic() - t0, said))
+
         with _join(joining(settings, [eps[n] for n in ("tasker", "robot_sim", "planner")]), "franka-handover-test") as bus:
             bus.subscribe(topics.ROBOT_STATE, lambda s: states.append((time.monotonic(), s)))
             bus.subscribe(topics.ROBOT_COMMAND, lambda c: commands.append((time.monotonic(), c)))
             bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
+            bus.subscribe(topics.TASKER_STATE, note)
             runner.join(timeout=170)
             franka = status.get("franka")
         wall = time.monotonic() - t0
     assert not runner.is_alive(), "the run did not end:\n" + "\n".join(lines[-15:])
     records = out.get("records")
-    tail = "\n".join(lines[-20:])
+    tail = "\n".join(lines[-5:] + ["the executive, change by change:"] + [f"{t:6.1f} s  {n}" for t, n in notes[-40:]])
     assert records, "no TrialRecord arrived:\n" + tail
     first = records[0]
     assert first["outcome"] == "success", f"{first}\n{tail}"

@@ -1,6 +1,5 @@
-"""The run-time hand crop: centring, radius, box, resampling, reasons, speed."""
-
-import time
+"""The run-time hand crop: centring, radius, box, resampling, reasons (its speed: `handover
+classifier bench`)."""
 
 import numpy as np
 import pytest
@@ -81,17 +80,20 @@ def test_reasons():
     assert crop_box((0.0, 0.0, 0.1), *f, 640, 576) is None
 
 
-def test_crop_takes_at_most_a_millisecond():
-    depth, _ = _frame((0.0, 0.0, 0.6))  # nearest working distance: the largest box
+def test_holes_in_the_depth_are_left_out_not_filled():
+    """The nearest working distance (the largest box: the crop's worst case for time, which
+    ``handover classifier bench`` measures, target p50 <= 1 ms a hand) with a grid of dropouts:
+    the crop loses exactly the dropped pixels inside the sphere, and still cuts the hand."""
+    depth, _ = _frame((0.0, 0.0, 0.6))
     noisy = depth.copy()
     noisy[::7, ::5] = 0
     h = np.array([0.0, 0.0, 0.6])
-    rng = np.random.default_rng(0)
-    for _ in range(20):
-        crop_hand(noisy, INTR.fx, INTR.fy, INTR.cx, INTR.cy, h, rng=rng)
-    times = []
-    for _ in range(200):
-        t = time.perf_counter()
-        crop_hand(noisy, INTR.fx, INTR.fy, INTR.cx, INTR.cy, h, rng=rng)
-        times.append(time.perf_counter() - t)
-    assert np.median(times) < 1e-3, f"median crop {np.median(times) * 1e3:.2f} ms"
+    clean = crop_hand(depth, INTR.fx, INTR.fy, INTR.cx, INTR.cy, h, rng=np.random.default_rng(0))
+    holed = crop_hand(noisy, INTR.fx, INTR.fy, INTR.cx, INTR.cy, h, rng=np.random.default_rng(0))
+    ys, xs = np.nonzero(depth)
+    pts = np.stack([(xs - INTR.cx) / INTR.fx, (ys - INTR.cy) / INTR.fy, np.ones_like(xs, float)], 1) * depth[ys, xs, None] / 1000
+    inside = np.linalg.norm(pts - h, axis=1) <= CROP_RADIUS
+    dropped = inside & (ys % 7 == 0) & (xs % 5 == 0)
+    assert clean.ok and holed.ok and dropped.sum() > 0
+    assert holed.n_valid == clean.n_valid - dropped.sum()
+    assert np.array_equal(holed.points, clean.points[~dropped[inside]])  # the same points, less the holes

@@ -5,6 +5,8 @@ numpy, onnxruntime or torch load (BLAS and the runtimes read them once):
 
 - latency: crop + sampling + inference of whole frames of a recorded feed (both hands of the
   body), one thread, p50/p99 per frame (target p50 <= 10 ms);
+- crop: the same frames cut alone (``core.cut_hands``, the classifier's own call), per hand
+  cut, p50/p99 (target p50 <= 1 ms);
 - throughput: two such workers at once, one per core, frames per second in total (>= 90);
 - network: onnxruntime against eager torch on the same normalised clouds, batch 1 and batch 8,
   one thread each (targets >= 1.5x and >= 2.5x). Needs torch (the ``train`` extra); without it
@@ -39,7 +41,7 @@ def _frames(feed: Path):
 
 def worker_frames(model_path: str, feed: str, n: int) -> dict:
     """Classify ``n`` frames (cycling the feed) in this process; per-frame times."""
-    from handover.services.classifier.core import Classifier
+    from handover.services.classifier.core import Classifier, cut_hands
     from handover.services.classifier.model import GraspModel
 
     info, frames = _frames(Path(feed))
@@ -53,7 +55,18 @@ def worker_frames(model_path: str, feed: str, n: int) -> dict:
         t0 = time.perf_counter()
         core.classify(d, b, info)
         times.append(time.perf_counter() - t0)
-    return {"times_ms": [t * 1e3 for t in times], "wall_s": time.perf_counter() - t_start, "hands_per_frame": 2}
+    wall = time.perf_counter() - t_start
+    # the crop alone, hand by hand, as the classifier cuts it (its own seed, threshold, radius, size)
+    crop_ms = []
+    for i in range(n):
+        d, b = frames[i % len(frames)]
+        t0 = time.perf_counter()
+        cuts = cut_hands(d, b, info, core.settings.seed, core.settings.min_confidence, core.radius, core.n_points)
+        dt = time.perf_counter() - t0
+        made = sum(c.crop is not None for c in cuts)
+        if made:
+            crop_ms.append(dt * 1e3 / made)
+    return {"times_ms": [t * 1e3 for t in times], "wall_s": wall, "hands_per_frame": 2, "crop_ms_per_hand": crop_ms}
 
 
 def worker_network(model_path: str, n: int) -> dict:
@@ -170,6 +183,7 @@ def _collect(p: subprocess.Popen) -> dict:
 def run(model: Path, feed: Path = BUNDLED_FEED, frames: int = 300, network_runs: int = 100) -> dict:
     single = _collect(_spawn(["frames", str(model), str(feed), str(frames)]))
     t = np.asarray(single["times_ms"])
+    crop = np.asarray(single["crop_ms_per_hand"])
     t0 = time.perf_counter()
     pair = [_spawn(["frames", str(model), str(feed), str(frames)]) for _ in range(2)]
     results = [_collect(p) for p in pair]
@@ -182,12 +196,15 @@ def run(model: Path, feed: Path = BUNDLED_FEED, frames: int = 300, network_runs:
         "model": str(model),
         "feed": str(feed),
         "one_thread": {"frames": frames, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "hands_per_frame": 2},
+        "crop": {"hands": len(crop), "p50_ms_per_hand": float(np.percentile(crop, 50)) if len(crop) else None,
+                 "p99_ms_per_hand": float(np.percentile(crop, 99)) if len(crop) else None},
         "two_cores": {"workers": 2, "frames_per_s": thr, "wall_s_with_startup": wall},
         "network": net,
         "bus": over_bus,
         "targets": {
             "bus_p99_ms<=30": over_bus["p99_ms"] is not None and over_bus["p99_ms"] <= 30.0,
             "p50_ms<=10": float(np.percentile(t, 50)) <= 10.0,
+            "crop_p50_ms<=1": bool(len(crop)) and float(np.percentile(crop, 50)) <= 1.0,
             "fps>=90": thr >= 90.0,
             "ort_vs_torch_batch1>=1.5": None if net["batch1"]["speedup"] is None else net["batch1"]["speedup"] >= 1.5,
             "ort_vs_torch_batch8>=2.5": None if net["batch8"]["speedup"] is None else net["batch8"]["speedup"] >= 2.5,
