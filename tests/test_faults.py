@@ -5,7 +5,8 @@ The feed is cached_feed("present-on-open-palm", 0) at 16 s: the person holds the
 the whole feed, so trials follow one another and there are trials after the restart. (At 12 s,
 two or three fitted until the arm slowed near the hand and the restarted planner loaded its
 compiled kernels: then the planner and panel cases saw one trial, and none after the restart,
-in one run of three.)
+in one run of three. On a machine five times slower than the README's, the planner's case ran
+out of feed at 16 s too: it plays 48 s, see case_planner.)
 Each case kills its service while the tasker follows a computed plan with most of the trajectory
 still to go (the panel's cases: later, see below), and the launcher restarts it (0.5 s back-off).
 For every case: the launcher restarts the service, a trial that ends after the restart succeeds,
@@ -299,7 +300,11 @@ def case_planner(cell, tmp_path):
         seen["trajectory"] = w.robot[-1][1].trajectory_id
         time.sleep(1.5)
 
-    records, w, t_kill, t_restart, _ = _run(cell, tmp_path, "planner", check)
+    # A longer feed: the trial under way ends on its old plan, and a second handover needs the
+    # restarted planner, which took 9.5 s to come back on a slow machine (its compiled kernels
+    # load), with 16 s of feed the second trial ran out of it. 48 s is the franka handover test's
+    # feed, the same scenario: one recording serves both.
+    records, w, t_kill, t_restart, _ = _run(cell, tmp_path, "planner", check, duration=48.0)
     ticks = [t for t, *_ in w.ops if t_kill <= t <= t_restart]
     gap = max(np.diff([t_kill, *ticks, t_restart]))
     ran = _ran_to_end(w, t_kill, seen["trajectory"])
