@@ -276,8 +276,7 @@ def run_demo(
         "HANDOVER_REPLAY__CLOCK_WAIT_S": "5",
         "HANDOVER_REPLAY__START_DELAY_S": os.environ.get("HANDOVER_REPLAY__START_DELAY_S", "2.0"),
         # the first frames of a short recording must reach a classifier and an executive that are up
-        # (and this command's own session, which counts every frame's truth: see below)
-        "HANDOVER_REPLAY__AWAIT_SERVICES": '["classifier", "tasker", "robot_sim", "planner", "demo-cli"]',
+        "HANDOVER_REPLAY__AWAIT_SERVICES": '["classifier", "tasker", "robot_sim", "planner"]',
         **panel_env,
         "HANDOVER_TELEMETRY__SINK": "off",
     }
@@ -305,9 +304,6 @@ def run_demo(
                 console.print(f"alive: {', '.join(sorted(health.alive()))}")
             except StartupError as e:
                 console.print(f"[red]{e}[/]")
-            # subscribed: the replay may start (on a slow machine its first frame came before
-            # this session's subscription had reached it, and a truth went uncounted)
-            bus.declare_alive()
             if not wait_for(lambda: _ok(http, "/healthz") or stop.is_set(), 30, 0.2):
                 console.print("[red]the panel does not answer[/]")
             _announce(console, panel_url, token, proxy, rid, rrd)

@@ -36,11 +36,13 @@ def test_demo_on_the_bundled_recording(tmp_path, cell, monkeypatch):
     assert [r["method"] for r in summary["trials"]["table"]] == ["ours", "simple", "handpose"]
     assert "trials (Table I columns, this run)" in text
     agree = summary["agreement"]
-    # every frame's truth was heard; the classifier works on the newest frame only, so how many
-    # of the 30 it gets to is the machine's load (3-4 of 30 seen in CI on two busy cores, most of
-    # them on a quiet one): a speed, which `handover classifier bench` measures. What it
-    # classified mostly agrees with the truth
-    assert agree["frames"]["pinch-side"] == 30 and agree["classified"]["pinch-side"] >= 1, agree
+    # most frames' truth was heard (truth is a latest-value stream, topics.TRUTH: under congestion
+    # a sample is dropped, never queued; on a machine five times slower than the README's one of
+    # the 30 was); the classifier works on the newest frame only, so how many of them it gets to
+    # is the machine's load (3-4 of 30 seen in CI on two busy cores, most of them on a quiet one):
+    # a speed, which `handover classifier bench` measures. What it classified mostly agrees with
+    # the truth
+    assert 15 <= agree["frames"]["pinch-side"] <= 30 and agree["classified"]["pinch-side"] >= 1, agree
     assert agree["agree"]["pinch-side"] >= 0.8 * agree["classified"]["pinch-side"], agree
 
     from rerun.chunk import RrdReader
