@@ -89,7 +89,7 @@ def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monk
             bus.subscribe(topics.ROBOT_COMMAND, lambda c: commands.append((time.monotonic(), c)))
             bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
             bus.subscribe(topics.TASKER_STATE, note)
-            runner.join(timeout=170)
+            runner.join(timeout=154 + FEED_S)  # start-up, the feed, the settling: the slack it had at 16 s
             franka = status.get("franka")
         wall = time.monotonic() - t0
     assert not runner.is_alive(), "the run did not end:\n" + "\n".join(lines[-15:])
@@ -133,7 +133,7 @@ def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monk
     assert len(trajs) >= 3 and not any(c.command_id in refused for c in trajs), refused
     executed = {s.trajectory_id for s in before if s.mode == "executing"}
     assert {c.trajectory.trajectory_id for c in trajs} <= executed
-    assert wall < 180, f"the handover took {wall:.0f} s"
+    assert wall < 164 + FEED_S, f"the handover took {wall:.0f} s"
     print(f"trial {first['trial_duration_s']:.2f} s, action {first['action_execution_s']:.2f} s; franka: "
           f"{d['trajectories']} trajectories, {d['completed']} completed, {d['grasps_held']} grasp(s) held, "
           f"tracking max {d['tracking_max_rad']} rad, robot clock {d['robot_clock_rate']}x; {wall:.0f} s wall")
