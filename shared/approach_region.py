@@ -21,14 +21,14 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from handover.shared.messages import KeepOut
+from handover.shared.messages import KEEP_OUT_HANDS, KeepOut
 from handover.shared.settings import TaskerSettings
 
 
 def keep_out(hands: Iterable, s: TaskerSettings) -> KeepOut:
-    """The rule as grasp requests carry it: these hands (panda_link0; at most 8), the
+    """The rule as grasp requests carry it: these hands (panda_link0; the first KEEP_OUT_HANDS), the
     executive's ``too_close_m`` and its approach region's settings."""
-    return KeepOut(hands=[tuple(float(v) for v in h) for h in hands][:8], radius_m=s.too_close_m,
+    return KeepOut(hands=[tuple(float(v) for v in h) for h in hands][:KEEP_OUT_HANDS], radius_m=s.too_close_m,
                    cone_deg=s.approach_cone_deg, reach_m=s.approach_reach_m, slack_m=s.approach_slack_m,
                    angle_deg=s.approach_angle_deg)
 

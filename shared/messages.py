@@ -302,12 +302,16 @@ PlanKind = Literal["grasp", "drop", "joint"]
 CandidateOutcomeName = Literal["ok", "no_ik", "in_collision", "occludes_camera", "plan_failed", "not_tried"]
 
 
+KEEP_OUT_HANDS = 8
+"""The most hands a grasp request's keep-out names (its builder, shared.approach_region, keeps the first)."""
+
+
 class KeepOut(Model):
     """The executive's rule for backing off (handover.shared.approach_region): a TCP within
     ``radius_m`` of any of ``hands`` outside the chosen candidate's approach region makes it back
     off home. The planner refuses paths to the standoff that break it."""
 
-    hands: list[Vec3] = Field(max_length=8, description="the hands the executive sees, panda_link0")
+    hands: list[Vec3] = Field(max_length=KEEP_OUT_HANDS, description="the hands the executive sees, panda_link0")
     radius_m: float = Field(gt=0, le=1, description="the executive's too_close_m")
     cone_deg: float = Field(gt=0, le=60)
     reach_m: float = Field(gt=0, le=1)

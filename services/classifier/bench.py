@@ -184,6 +184,7 @@ def run(model: Path, feed: Path = BUNDLED_FEED, frames: int = 300, network_runs:
     single = _collect(_spawn(["frames", str(model), str(feed), str(frames)]))
     t = np.asarray(single["times_ms"])
     crop = np.asarray(single["crop_ms_per_hand"])
+    crop_p50 = float(np.percentile(crop, 50)) if len(crop) else None
     t0 = time.perf_counter()
     pair = [_spawn(["frames", str(model), str(feed), str(frames)]) for _ in range(2)]
     results = [_collect(p) for p in pair]
@@ -196,7 +197,7 @@ def run(model: Path, feed: Path = BUNDLED_FEED, frames: int = 300, network_runs:
         "model": str(model),
         "feed": str(feed),
         "one_thread": {"frames": frames, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "hands_per_frame": 2},
-        "crop": {"hands": len(crop), "p50_ms_per_hand": float(np.percentile(crop, 50)) if len(crop) else None,
+        "crop": {"hands": len(crop), "p50_ms_per_hand": crop_p50,
                  "p99_ms_per_hand": float(np.percentile(crop, 99)) if len(crop) else None},
         "two_cores": {"workers": 2, "frames_per_s": thr, "wall_s_with_startup": wall},
         "network": net,
@@ -204,7 +205,7 @@ def run(model: Path, feed: Path = BUNDLED_FEED, frames: int = 300, network_runs:
         "targets": {
             "bus_p99_ms<=30": over_bus["p99_ms"] is not None and over_bus["p99_ms"] <= 30.0,
             "p50_ms<=10": float(np.percentile(t, 50)) <= 10.0,
-            "crop_p50_ms<=1": bool(len(crop)) and float(np.percentile(crop, 50)) <= 1.0,
+            "crop_p50_ms<=1": crop_p50 is not None and crop_p50 <= 1.0,
             "fps>=90": thr >= 90.0,
             "ort_vs_torch_batch1>=1.5": None if net["batch1"]["speedup"] is None else net["batch1"]["speedup"] >= 1.5,
             "ort_vs_torch_batch8>=2.5": None if net["batch8"]["speedup"] is None else net["batch8"]["speedup"] >= 2.5,
