@@ -18,6 +18,21 @@ _SERVICE_CACHE = Path(tempfile.mkdtemp(prefix="handover-test-cache-"))
 """The cache folder of the services the tests start (their panels' trial ledgers and tokens)."""
 
 
+LOOP_FEED = "present-on-open-palm"
+LOOP_FEED_TIMEOUT = pytest.mark.timeout(300, func_only=True)
+"""The loop tests' time limit, on the test alone: their module fixtures record the feeds they
+play (:func:`loop_feed`) outside it. A first recording of the 48 s feed took 5 min on a slow
+machine, more than the 300 s a test has; every later run finds it in the cache."""
+
+
+def loop_feed(duration: float | None = None) -> Path:
+    """The loop tests' feed, seed 0: a person presents a block on an open palm and holds it
+    (``duration`` s of it, default the whole script), recorded into the cache on first use."""
+    from handover.world.episodes import cached_feed
+
+    return cached_feed(LOOP_FEED, 0, duration=duration)
+
+
 def start_service(name: str, cell: str, listen: int, connect: list[int] = (), capture: bool = False, **env) -> subprocess.Popen:
     """``python -m services.<name>`` on explicit loopback endpoints, with extra HANDOVER_ env."""
     e = dict(

@@ -5,10 +5,12 @@ service."""
 from __future__ import annotations
 
 import io
+import json
 import threading
 
 from rich.console import Console
 
+from handover.bench import MAX_TRIAL_S
 from handover.demo import BUNDLED, run_demo
 from handover.shared.settings import LauncherSettings, PanelSettings, Settings
 from handover.shared.topics import SERVICES
@@ -140,13 +142,16 @@ def test_the_closed_loop_demo_hands_a_block_over_through_the_processes(tmp_path,
                         panel=PanelSettings(port=free_port_block(1)))
     out = io.StringIO()
     rrd = tmp_path / "closed.rrd"
-    summary = demo.run_closed_loop(settings, 1, Console(file=out, width=200, force_terminal=False), threading.Event(), rrd=rrd)
+    # the bench's trial timeout, not the demo's 20 s: on a slow machine the handover takes longer
+    # (CI's took just over 20 s), and how long it takes is the bench's figure, not this test's
+    summary = demo.run_closed_loop(settings, 1, Console(file=out, width=200, force_terminal=False), threading.Event(), rrd=rrd,
+                                   max_trial_s=MAX_TRIAL_S)
     text = out.getvalue()
 
     assert summary["alive"] == sorted((*demo.CLOSED_LOOP_SERVICES, "camera_replay")), text[:2000]  # the world stands in for the camera
     (row,) = summary["rows"]
     assert (row["index"], row["seed"], row["condition"]) == (demo.CLOSED_LOOP_FIRST, demo.CLOSED_LOOP_SEED, "attentive")
-    assert row["tasker_outcome"] == "success" and row["handoversim"] == "success" and row["block_at_drop"], row
+    assert row["tasker_outcome"] == "success" and row["handoversim"] == "success" and row["block_at_drop"], json.dumps(row)
     assert row["person"]["block"] == "table" and row["world_contacts"] == 0
     # HandoverSim's success needs the person to have let go of the block the robot holds
     assert [w for _t, w in row["events"]][:2] == ["robot holds the block", "robot released the block"], row["events"]

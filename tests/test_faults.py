@@ -60,13 +60,23 @@ import pytest
 from handover.run import run_feed
 from handover.shared.panda import Q_HOME
 from handover.shared.settings import Settings
-from tests.conftest import free_port
+from tests.conftest import LOOP_FEED_TIMEOUT, free_port, loop_feed
 from tests.test_run import _base_port, _join
 
 PERCEPTION_S = 0.5
 """The reaction bound where the service's death leaves the arm without fresh perception or supervision."""
 FEED_S = 16.0
+LONG_FEED_S = 48.0
 WAITING = ("wait for human", "avoid human")
+
+
+pytestmark = LOOP_FEED_TIMEOUT
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _feeds():
+    for duration in (FEED_S, LONG_FEED_S):
+        loop_feed(duration)
 
 
 class KnownBug(AssertionError):
@@ -116,6 +126,18 @@ class Watch:
         return min(t for t, _, tr in self.ops if tr == trial_id)
 
 
+def _story(w: "Watch") -> list[tuple[float, str, str, str]]:
+    """The executive's story as the watcher heard it: each change of operator or note, with the
+    logical state's true predicates (what a failed wait prints)."""
+    out, last = [], None
+    for t, s in w.states:
+        key = (s.operator, s.note, tuple(sorted(k for k, v in s.logical_state.items() if v)))
+        if key != last:
+            out.append((round(t, 2), s.operator, s.note, ",".join(key[2])))
+            last = key
+    return out[-25:]
+
+
 def _first(samples, after: float, pred) -> float | None:
     return next((t for t, *rest in samples if t > after and pred(*rest)), None)
 
@@ -143,10 +165,8 @@ def _run(cell, tmp_path, case: str, check, duration: float = FEED_S):
     end; returns (records, watch, t_kill, t_restart, panel's /api/trials or None)."""
     from handover.launcher import Launcher, endpoints, joining, section_env, supervise
     from handover.shared.bus import wait_for
-    from handover.world.episodes import cached_feed
-
     service = case.split("-")[0]
-    path = cached_feed("present-on-open-palm", 0, duration=duration)
+    path = loop_feed(duration)
     base = _base_port()
     settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10},
                         tasker={"journal_file": tmp_path / "tasker.trial.json"},
@@ -167,7 +187,11 @@ def _run(cell, tmp_path, case: str, check, duration: float = FEED_S):
         with _join(joining(settings, [eps[n] for n in ("tasker", "robot_sim", "classifier")]), "fault-test") as bus:
             w = Watch(bus)
             when = WHEN.get(case, Watch.mid_approach)
-            assert wait_for(lambda: when(w), 60), w.ops[-5:]
+            # the 60 s count from the first frame: opening a feed verifies all of it, which for
+            # the 48 s feed took 29 s on a slow machine, and the camera starts after settle_s
+            playing = lambda: getattr(w.status.get("camera_replay"), "state", "") in ("playing", "finished")
+            assert wait_for(playing, 180), f"the camera did not play: {w.status.get('camera_replay')}"
+            assert wait_for(lambda: when(w), 60), _story(w)
             pid = w.status[service].pid
             t_kill = time.monotonic()
             os.kill(pid, signal.SIGKILL)
@@ -304,7 +328,7 @@ def case_planner(cell, tmp_path):
     # restarted planner, which took 9.5 s to come back on a slow machine (its compiled kernels
     # load), with 16 s of feed the second trial ran out of it. 48 s is the franka handover test's
     # feed, the same scenario: one recording serves both.
-    records, w, t_kill, t_restart, _ = _run(cell, tmp_path, "planner", check, duration=48.0)
+    records, w, t_kill, t_restart, _ = _run(cell, tmp_path, "planner", check, duration=LONG_FEED_S)
     ticks = [t for t, *_ in w.ops if t_kill <= t <= t_restart]
     gap = max(np.diff([t_kill, *ticks, t_restart]))
     ran = _ran_to_end(w, t_kill, seen["trajectory"])

@@ -31,6 +31,7 @@ from handover.shared.feed import (
     TRUTH_TOPIC,
     FeedError,
     FeedWriter,
+    feed_start_ns,
     open_feed,
     summarize_feed,
 )
@@ -257,6 +258,8 @@ def test_summary(recorded):
     assert (s.width, s.height, s.depth_mode, s.compression) == (W, H, "NFOV_UNBINNED", "zstd")
     assert "30 depth frames at 30.00 fps" in s.format()
     assert json.loads(json.dumps(s.as_dict()))["topics"][DEPTH_TOPIC]["count"] == 30
+    # the replay's clock starts from the summary's statistics, before it verifies: the same time
+    assert feed_start_ns(path) == s.start_ns
 
 
 def test_depth_decode_is_fast(recorded):
@@ -457,10 +460,14 @@ def test_not_a_feed_is_refused(recorded, tmp_path):
     with pytest.raises(FeedError, match="not an MCAP file") as err:
         open_feed(junk)
     assert str(junk) in str(err.value)
+    with pytest.raises(FeedError, match="not an MCAP file"):
+        feed_start_ns(junk)
     truncated = tmp_path / "truncated.mcap"
     truncated.write_bytes(recorded[0].read_bytes()[:50_000])
     with pytest.raises(FeedError, match="truncated"):
         open_feed(truncated)
+    with pytest.raises(FeedError, match="truncated"):
+        feed_start_ns(truncated)
     # a garbled summary at the end of an otherwise whole file
     raw = bytearray(recorded[0].read_bytes())
     raw[-60:-20] = bytes(40)

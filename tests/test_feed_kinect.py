@@ -44,6 +44,7 @@ from handover.shared.feed import (
     encode_image,
     encode_markers,
     encode_tf_static,
+    feed_start_ns,
     msgdef,
     open_feed,
 )
@@ -446,6 +447,7 @@ def test_a_rosbag2_folder_reads_as_its_files_together(scene_feeds, tmp_path):
     with open_feed(folder) as r:
         assert len(r.files) == 2 and r.source == SOURCE_DRIVER
         assert r.summary.frames == 60 and r.summary.topics[TF_STATIC_TOPIC].count == 1
+        assert feed_start_ns(folder) == r.summary.start_ns  # the earliest of its files'
         depth_seqs = [it.message.seq for it in r.items([DEPTH_TOPIC])]
         info = next(it.message for it in r.items([CAMERA_INFO_TOPIC]))
     assert depth_seqs == list(range(60))  # rosbag2's zero sequences: the index across both files

@@ -42,7 +42,7 @@ from handover.services.planner.core import Q_DROP
 from handover.shared import topics
 from handover.shared.panda import FR3_Q_MAX, FR3_Q_MIN
 from handover.shared.settings import Settings
-from tests.conftest import free_port_block
+from tests.conftest import LOOP_FEED_TIMEOUT, free_port_block, loop_feed
 from tests.test_run import _join  # a session on the run's router, once the launcher has opened it
 
 LOOP = ("planner", "classifier", "franka", "tasker")
@@ -55,10 +55,13 @@ def _franky_sim_runs():
     assert why is None, f"franky-sim cannot run here: {why}"
 
 
-def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monkeypatch):
-    from handover.world.episodes import cached_feed
+@pytest.fixture(scope="module")
+def feed():
+    return loop_feed(FEED_S)
 
-    feed = cached_feed("present-on-open-palm", 0, duration=FEED_S)
+
+@LOOP_FEED_TIMEOUT
+def test_a_whole_handover_with_the_franka_service_in_robot_sims_place(cell, monkeypatch, feed):
     base = free_port_block(6)
     settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10, "robot_model": "fr3"},
                         tasker={"still_rad_s": STILL_RAD_S})

@@ -15,17 +15,23 @@ import pytest
 
 from handover.run import run_feed
 from handover.shared.settings import Settings
-from tests.conftest import free_port_block
+from tests.conftest import LOOP_FEED_TIMEOUT, free_port_block, loop_feed
 
 DROP_XY = (0.30, -0.42)
 """Where the planner's drop configuration puts the TCP (handover.services.planner.core.Q_DROP)."""
 
 
+pytestmark = LOOP_FEED_TIMEOUT
+
+
 @pytest.fixture(scope="module")
 def feed():
-    from handover.world.episodes import cached_feed
+    return loop_feed()
 
-    return cached_feed("present-on-open-palm", 0)
+
+@pytest.fixture(scope="module")
+def feed12():
+    return loop_feed(12.0)
 
 
 def _base_port() -> int:
@@ -67,7 +73,7 @@ def _join(settings, name: str, timeout_s: float = 30.0):
             time.sleep(0.2)
 
 
-def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_still_completes(cell):
+def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_still_completes(cell, feed12):
     """The fault test: SIGKILL the classifier while the tasker follows its plan. Within 0.5 s the
     robot stops or backs off; the launcher restarts the classifier; the handover completes. A
     12 s version of the feed (the hold goes on), so there is time left after the restart."""
@@ -78,9 +84,8 @@ def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_sti
     from handover.launcher import endpoints, joining
     from handover.shared import topics
     from handover.shared.bus import Bus, wait_for
-    from handover.world.episodes import cached_feed
 
-    path = cached_feed("present-on-open-palm", 0, duration=12.0)
+    path = feed12
     base = _base_port()
     settings = Settings(cell=cell, launcher={"base_port": base}, planner={"sight_margin_m": 0.10})
     out: dict = {}
@@ -94,6 +99,10 @@ def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_sti
         progress: list[float] = []
         bus.subscribe(topics.ROBOT_STATE, lambda s: (robot.append((time.monotonic(), s.mode)), progress.append(s.trajectory_progress)))
         bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
+        # the 60 s below count from the first frame (the camera starts after settle_s and verifies
+        # the whole feed before it plays)
+        playing = lambda: getattr(status.get("camera_replay"), "state", "") in ("playing", "finished")
+        assert wait_for(playing, 180), f"the camera did not play: {status.get('camera_replay')}"
         # kill mid-approach: following the plan with most of the trajectory still to go (a kill in
         # its last moments would race the trajectory's own end)
         assert wait_for(lambda: ops and ops[-1][1] == "follow plan" and robot and robot[-1][1] == "executing" and progress[-1] < 0.5, 60), ops[-5:]

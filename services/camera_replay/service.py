@@ -35,7 +35,7 @@ from collections import deque
 from pathlib import Path
 
 from handover.services.camera_replay.replay import Replay
-from handover.shared.feed import FeedError, open_feed
+from handover.shared.feed import FeedError, feed_start_ns, open_feed
 from handover.shared.health import HealthMonitor
 from handover.shared.messages import DepthFrame
 from handover.shared.runtime import ServiceContext, service_main
@@ -228,9 +228,11 @@ def preroll(ctx: ServiceContext, path: Path | None) -> None:
     stamps before it lies just before the recording on the same time line, not in another year."""
     if path is None or _version(path) is None:
         return
-    try:
-        with open_feed(path, cell=ctx.settings.cell) as reader:
-            start_ns = reader.summary.start_ns
+    try:  # the summary's statistics: play_file verifies the whole file once, not twice
+        start_ns = feed_start_ns(path)
+        if start_ns is None:
+            with open_feed(path, cell=ctx.settings.cell) as reader:
+                start_ns = reader.summary.start_ns
     except Exception:  # a bad file is refused, with its reason, when it is played
         return
     cfg = ctx.settings.replay

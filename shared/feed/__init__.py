@@ -61,7 +61,8 @@ The package, one concern per module (no module imports one below it in this list
                    :func:`truth_from_json`, camera info fields, the tf composition)
 ``writer``         :class:`FeedWriter`
 ``reader``         :class:`FeedReader`, its records and summary, :func:`open_feed`,
-                   :func:`summarize_feed`, :func:`measure_decode`
+                   :func:`summarize_feed`, :func:`measure_decode`,
+                   :func:`feed_start_ns`
 ``__main__``       the CLI, ``python -m handover.shared.feed FILE [--json]``
 =================  ===========================================================================
 
@@ -109,6 +110,7 @@ from handover.shared.feed.reader import (
     FeedReader,
     FeedSummary,
     TopicStats,
+    feed_start_ns,
     measure_decode,
     open_feed,
     summarize_feed,
@@ -159,6 +161,7 @@ __all__ = [
     "encode_markers",
     "encode_tf_static",
     "encode_truth",
+    "feed_start_ns",
     "measure_decode",
     "msgdef",
     "open_feed",

@@ -1,7 +1,7 @@
 """Reading: :class:`FeedReader`, a recorded feed verified at open and read as our messages, with
 its records (:class:`FeedItem`, :class:`FeedFrame`) and summary (:class:`TopicStats`,
 :class:`FeedSummary`), and the helpers :func:`open_feed`, :func:`summarize_feed` and
-:func:`measure_decode`.
+:func:`measure_decode` and :func:`feed_start_ns` (the start time, unverified).
 
 Opening verifies the whole file: the profile, every required topic with its schema, every
 chunk's CRC, every message decoded and converted, camera info and image sizes consistent, the
@@ -634,6 +634,26 @@ def open_feed(path: str | os.PathLike, *, cell: str = "cell0", source: str | Non
     """Open and verify a recorded feed (an MCAP file or a rosbag2 folder); raises
     :class:`FeedError` naming what is wrong."""
     return FeedReader(path, cell=cell, source=source)
+
+
+def feed_start_ns(path: str | os.PathLike) -> int | None:
+    """The first log time of a feed from its MCAP summary's statistics, without verifying the
+    messages (None where a part has no statistics). Why a second way: verifying reads and
+    converts every frame (29 s for a 48 s feed on a slow machine), and a replay that only needs
+    its clock's start before it verifies would otherwise pay that twice. Structure errors (not
+    MCAP, truncated, no summary) raise :class:`FeedError` as :func:`open_feed` does."""
+    p = Path(path)
+    starts = []
+    for f in bag_files(p) if is_bag_folder(p) else [p]:
+        part = _Part(f)
+        try:
+            stats = part.summary.statistics
+            if stats is None or stats.message_count == 0:
+                return None
+            starts.append(int(stats.message_start_time))
+        finally:
+            part.close()
+    return min(starts) if starts else None
 
 
 def summarize_feed(path: str | os.PathLike) -> FeedSummary:
