@@ -321,6 +321,13 @@ class TaskerSettings(Section):
         "it the approach is re-aimed before it starts. Half of goal_tolerance_m: a person's sway and the tracker's jitter stay "
         "within 1-2 cm, a larger motion is the person moving, and a shifted straight approach no longer keeps its clearance",
     )
+    watch_hold_s: float = Field(
+        default=0.6, ge=0, le=5,
+        description="final approach: a palm that moved beyond watch_tolerance_m first holds the arm still this long; back within "
+        "it, the approach goes on from where the arm stopped, else it stops and the goal is given up. Why: the body tracker "
+        "misplaces a hand by several cm for a few frames (the simulated one for 12 frames, 0.4 s, on average; world/tracker.py), "
+        "and a stop costs the back-off and a new approach; 0.6 s sees most of those episodes end. 0: stop at once",
+    )
     close_region_m: float = Field(
         default=0.015, gt=0, le=0.1,
         description="the fingers close only with the block centre this near where the planned grasp holds it, across the pads and "

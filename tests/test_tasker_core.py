@@ -567,18 +567,78 @@ def _to_final_approach(w):
                  and w.ex.motion.purpose == "approach" and w.sim.mode == "executing")
 
 
-def test_a_hand_that_moves_beyond_the_tolerance_stops_the_final_approach(planner):
+@pytest.mark.parametrize("hold_s", [0.0, 0.6])
+def test_a_hand_that_moves_beyond_the_tolerance_stops_the_final_approach(planner, hold_s):
+    """The arm stops at once; with ``watch_hold_s`` it holds still that long with the goal kept
+    (the palm might come back), then gives the goal up; without, it gives it up at once."""
     hand = Hand()
-    w = World(planner, [hand])
+    w = World(planner, [hand], TaskerSettings(watch_hold_s=hold_s))
     assert _to_final_approach(w)
     t = w.now
     hand.wrist = hand.wrist + np.array([0.0, 0.03, 0.0])  # 3 cm: past the 2 cm watch, inside the 4 cm goal tolerance
-    w.run(0.5)
+    w.run(0.3)
+    assert any(c.kind == "stop" for at, c in w.commands if at >= t)
+    if hold_s:
+        assert w.ex.goal is not None and w.operator == "grasp object" and "holding still" in w.states[-1].note
+        assert not any(c.kind == "trajectory" for at, c in w.commands if at >= t)  # still, not going on
+    w.run(hold_s + 0.5)
     after = [c for at, c in w.commands if at >= t]
-    assert any(c.kind == "stop" for c in after)
     assert not any(_closes(c) for c in after)  # never closed
-    assert w.ex.goal is None and "grasp object" not in w.ops(since=t + 0.3)
+    assert w.ex.goal is None and "grasp object" not in w.ops(since=t + hold_s + 0.3)
 
+
+def test_a_palm_misplaced_for_a_few_frames_holds_the_approach_and_it_goes_on_from_where_it_stopped(planner):
+    """The body tracker's misplacement episode (world/tracker.py: 2-5 cm for 12 frames on
+    average): the palm jumps 3 cm for 0.3 s and comes back. The arm stops and holds, the goal is
+    kept, the rest of the approach starts where the arm stopped, and the block is taken with no
+    back-off and no new plan."""
+    hand = Hand()
+    w = World(planner, [hand])
+    assert _to_final_approach(w)
+    asked, t = len(w.requests), w.now
+    real = hand.wrist.copy()
+    hand.wrist = real + np.array([0.0, 0.03, 0.0])
+    w.run(0.3)
+    assert w.sim.mode in ("idle", "stopping") and w.ex.held_since is not None
+    hand.wrist = real
+    assert w.run(15.0, until=lambda w: w.records)
+    assert w.records[0].outcome == "success" and w.records[0].backoffs == 0
+    assert "grasp" not in [r.kind for r in w.requests[asked:]]  # no new grasp plan: the goal was kept
+    resumed = [(at, c) for at, c in w.commands if at > t and c.command_id.startswith("approach") and "-h" in c.trajectory.trajectory_id]
+    assert len(resumed) == 1 and w.sim.counts["refused"] == 0
+    at, cmd = resumed[0]
+    g_end = np.asarray(cmd.trajectory.positions[-1])
+    assert float(np.abs(np.asarray(cmd.trajectory.positions[0]) - g_end).max()) > 1e-3  # it had some way to go
+
+
+def test_a_resumed_approach_stays_on_the_checked_line_and_within_the_limits(planner):
+    """The rest of an approach from where the arm stopped on it (30 %, 60 %, 90 % in): its TCP
+    stays within the planner's 2 mm of the approach's straight line, it ends where the approach
+    ends, and it is rest to rest within the limits the plan was timed to (the Panda's, and an
+    FR3's at dynamics factor 0.45), as the robot's driver checks them."""
+    from handover.shared.motion import check_trajectory
+    from handover.shared.panda import PANDA_LIMITS, planning_limits, tcp_pose
+
+    w = World(planner, [Hand()])
+    assert _to_final_approach(w)
+    g, ex = w.ex.goal, w.ex
+    a = g.planned_approach
+    P = np.asarray(a.positions)
+    p0, p1 = tcp_pose(P[0])[:3, 3], tcp_pose(P[-1])[:3, 3]
+    axis = (p1 - p0) / np.linalg.norm(p1 - p0)
+    for limits in (PANDA_LIMITS, planning_limits("fr3", 0.45)):
+        g.v_max, g.a_max = limits.v_max, limits.a_max
+        for frac in (0.3, 0.6, 0.9):
+            g.approach = a
+            ex.q = P[int(frac * (len(P) - 1))].copy()
+            ex.resume(g)
+            traj = g.approach
+            assert traj is not a and "-h" in traj.trajectory_id
+            assert check_trajectory(traj, ex.q, np.zeros(7), 1e-9, 0.0, limits) is None
+            np.testing.assert_allclose(np.asarray(traj.positions[-1]), P[-1], atol=1e-12)
+            tcp = np.array([tcp_pose(q)[:3, 3] for q in np.asarray(traj.positions)])
+            off = tcp - p0 - np.outer((tcp - p0) @ axis, axis)
+            assert float(np.linalg.norm(off, axis=1).max()) < 0.0021, (frac, float(np.linalg.norm(off, axis=1).max()))
 
 def test_stale_perception_stops_the_final_approach(planner):
     hand = Hand()

@@ -61,6 +61,7 @@ from handover.shared.messages import (
 from handover.shared.panda import (
     A_MAX,
     GRIPPER_WIDTH_MAX,
+    J_MAX,
     Q_HOME,
     V_MAX,
     gripper_min_distance,
@@ -196,6 +197,49 @@ class TraceEntry:
     state: dict[str, bool]
 
 
+HAND_MOVED = "the hand moved"
+"""The watch's reason for a palm beyond ``watch_tolerance_m`` (the one that holds first)."""
+REST_TO_REST_MARGIN = 0.9
+"""A resumed approach keeps to 90 % of the limits its plan was timed to, as a re-aimed one does."""
+
+
+def rest_to_rest(path: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, trajectory_id: str, dt: float = 0.01,
+                 j_max: np.ndarray = J_MAX) -> Trajectory:
+    """A waypoint path (N, 7) timed through straight joint segments, each rest to rest with a
+    quintic (zero velocity and acceleration at both ends: a Franka refuses a jump in
+    acceleration) as short as 90 % of ``v_max``, ``a_max`` and ``j_max`` allow on the joint that
+    limits it, sampled every ``dt`` plus each segment's end: the planner's timing of straight
+    segments (services/planner/timing.py) without its solver. The quintic's peaks, per unit of
+    the move: velocity 1.875 / T, acceleration 5.774 / T^2, jerk 60 / T^3."""
+    P = np.asarray(path, dtype=float)
+    m = REST_TO_REST_MARGIN
+    v, a, j = (np.asarray(x, dtype=float) for x in (v_max, a_max, j_max))
+    times, pos, vel = [np.zeros(1)], [P[:1]], [np.zeros((1, 7))]
+    t0 = 0.0
+    for q0, q1 in zip(P[:-1], P[1:]):
+        d = q1 - q0
+        L = np.abs(d)
+        if L.max() < 1e-9:
+            continue
+        T = float(max(dt, np.max(1.875 * L / (m * v)), np.max(np.sqrt(5.774 * L / (m * a))), np.max(np.cbrt(60.0 * L / (m * j)))))
+        t = np.append(np.arange(dt, T, dt), T)
+        if len(t) > 1 and t[-1] - t[-2] < 1e-6:
+            t = np.delete(t, -2)
+        u = t / T
+        s = u ** 3 * (10 - 15 * u + 6 * u ** 2)
+        ds = 30 * u ** 2 * (1 - u) ** 2 / T
+        times.append(t0 + t)
+        pos.append(q0 + s[:, None] * d)
+        vel.append(ds[:, None] * d)
+        t0 += T
+    if len(times) == 1:  # nothing to move: at rest where it is, two samples
+        times.append(np.array([dt]))
+        pos.append(P[:1])
+        vel.append(np.zeros((1, 7)))
+    return Trajectory(trajectory_id=trajectory_id, times=np.concatenate(times), positions=np.concatenate(pos),
+                      velocities=np.concatenate(vel))
+
+
 class Executive:
     """The reactive handover executive (see the module docstring)."""
 
@@ -263,6 +307,8 @@ class Executive:
         """The target hand holds a block but its classification fails the entropy gate."""
         self.close_target: float | None = None
         """The width (m) the fingers were last sent to close to (None: not closing)."""
+        self.held_since: float | None = None
+        """When the watched approach began to hold still for a palm that moved (None: not holding)."""
         self.advice = ""
         """What the person could do (TaskerState.advice): from the gate, or the planner's advice."""
         self.plan_advice = ""
@@ -679,8 +725,55 @@ class Executive:
         if d is None:
             return "the hand is not placed"
         if float(np.linalg.norm(d)) > self.s.watch_tolerance_m:
-            return f"the hand moved {100 * float(np.linalg.norm(d)):.1f} cm"
+            return f"{HAND_MOVED} {100 * float(np.linalg.norm(d)):.1f} cm"
         return ""
+
+    def hold(self, why: str) -> bool:
+        """Hold the watched approach still, instead of stopping it, while ``why`` is a palm that
+        moved and it has not held for ``watch_hold_s`` yet: True while it holds. The arm halts
+        where it is and the goal is kept; once the palm is back within ``watch_tolerance_m``
+        the approach goes on from there (:meth:`resume`).
+
+        Why: the body tracker misplaces a hand by 2-5 cm for a few frames now and then, and
+        the palm the watch reads moves with it, while the block and the hand stay where they
+        were. In session 31's bench, 8 of the 15 approaches stopped for a moved hand came with
+        such an episode (docs/bench.md), and a stop costs the back-off home and a new
+        approach. A hand that really moved stays away and the approach stops as before, this
+        much later, with the arm still meanwhile. Only a moved palm holds: stale perception, an
+        uncertain class or a block gone stop at once."""
+        if not why.startswith(HAND_MOVED) or self.s.watch_hold_s <= 0:
+            return False
+        if self.held_since is None:
+            self.held_since = self.now
+            if self.trial is not None:
+                self.trial.note(self.now, f"approach held: {why}")
+        if self.now - self.held_since > self.s.watch_hold_s:
+            return False
+        self.note = f"grasp: holding still, {why}"[:200]
+        self.halt()
+        return True
+
+    def resume(self, g: Goal) -> None:
+        """After a hold that stopped the arm part way in: the rest of the (re-aimed) approach,
+        from where the arm is to its end, timed rest to rest (:func:`rest_to_rest`) within the
+        limits the plan was timed to. Nothing to do while the arm is still at the approach's
+        start.
+
+        The path: from the arm, through the approach's remaining waypoints (its samples at rest:
+        the planner times each straight segment of its reduced path rest to rest, and a re-aim
+        keeps the samples), to its end. The arm stopped on one of those segments, so every
+        segment of it is part of one the planner checked to keep the TCP within 2 mm of the line
+        (tests/test_tasker_core.py measures it). Why no new plan: a round trip to the planner,
+        with the arm waiting near the hand, for what is left of a line it already checked."""
+        if self.q is None or self.at_start(g.approach) or len(g.approach.times) < 2:
+            return
+        P = np.asarray(g.approach.positions, dtype=float)
+        near = int(np.argmin(np.abs(P - self.q).max(axis=1)))
+        V0 = np.asarray(g.planned_approach.velocities, dtype=float)
+        same = len(V0) == len(P)  # the planned approach or a re-aim of it (an earlier resume is not)
+        corners = [k for k in range(near + 1, len(P) - 1) if same and np.abs(V0[k]).max() < 1e-9]
+        path = np.vstack([self.q[None, :], P[corners], P[-1:]])
+        g.approach = rest_to_rest(path, g.v_max, g.a_max, f"{g.planned_approach.trajectory_id}-h{self.tick_count}")
 
     def _hand_offset(self, g: Goal, since_plan: bool = False) -> np.ndarray | None:
         """How far the holding hand's palm is from where the approach aims (``since_plan``: from

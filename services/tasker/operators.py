@@ -138,7 +138,9 @@ def grasp_object(x: Executive) -> Status:
     The paper's Grasp object runs open loop once started. Ours watches every tick from the
     standoff on (``Executive.watch``): with perception stale, the classification uncertain, the
     block gone, or the block more than ``watch_tolerance_m`` from where the approach aims, the
-    arm stops and the goal is given up (Avoid human then backs off). Within the tolerance the
+    arm stops and the goal is given up (Avoid human then backs off). A palm that moved holds the
+    arm still first, for up to ``watch_hold_s`` (``Executive.hold``): back within the tolerance,
+    the approach goes on from where the arm stopped (``Executive.resume``). Within the tolerance the
     approach is re-aimed at the fresh block before it starts (``Executive.retarget``). The
     fingers close only when perception puts the block between them (``Executive.block_between``):
     closing on a hand that moved away closes on nothing, or on its fingers. And they close only
@@ -172,9 +174,11 @@ def grasp_object(x: Executive) -> Status:
     if x.grasp_stage == "approach":
         why = x.watch(goal)
         if why:
-            return x.stop_grasp(why)
+            return RUNNING if x.hold(why) else x.stop_grasp(why)
+        x.held_since = None
         if x.motion is None or x.motion.purpose != "approach":
             x.retarget(goal)  # not sent yet: aim at the block where it is now
+            x.resume(goal)  # and after a hold, go on from where the arm stopped
         x.note = "grasp: moving in"
         status = x.move(goal.approach, "approach")
         if status is FAILED:
@@ -188,7 +192,8 @@ def grasp_object(x: Executive) -> Status:
     if not closing:  # once the fingers are on their way, they finish
         why = x.watch(goal)
         if why:
-            return x.stop_grasp(why)
+            return RUNNING if x.hold(why) else x.stop_grasp(why)
+        x.held_since = None
         if not x.block_between():
             return x.stop_grasp("the block is not between the fingers")
     x.note = "grasp: closing"
@@ -254,6 +259,7 @@ def find_feasible_goals(x: Executive) -> Status:
 
 def _enter_grasp(x: Executive) -> None:
     x.grasp_stage = "open"
+    x.held_since = None
     x.trial_event("grasp_started")
 
 
