@@ -1,6 +1,6 @@
 """Reading: :class:`FeedReader`, a recorded feed verified at open and read as our messages, with
 its records (:class:`FeedItem`, :class:`FeedFrame`) and summary (:class:`TopicStats`,
-:class:`FeedSummary`), and the helpers :func:`open_feed`, :func:`summarize_feed` and
+:class:`FeedSummary`), and the helpers :func:`open_feed`, :func:`summarize_feed`,
 :func:`measure_decode` and :func:`feed_start_ns` (the start time, unverified).
 
 Opening verifies the whole file: the profile, every required topic with its schema, every
