@@ -19,6 +19,8 @@ _SERVICE_CACHE = Path(tempfile.mkdtemp(prefix="handover-test-cache-"))
 
 
 LOOP_FEED = "present-on-open-palm"
+LONG_LOOP_FEED_S = 48.0
+"""The long loop feed: the franka handover test's, and the planner fault case's (one recording)."""
 LOOP_FEED_TIMEOUT = pytest.mark.timeout(300, func_only=True)
 """The loop tests' time limit, on the test alone: their module fixtures record the feeds they
 play (:func:`loop_feed`) outside it. A first recording of the 48 s feed took 5 min on a slow
@@ -31,6 +33,17 @@ def loop_feed(duration: float | None = None) -> Path:
     from handover.world.episodes import cached_feed
 
     return cached_feed(LOOP_FEED, 0, duration=duration)
+
+
+def await_playing(status: dict, timeout_s: float = 180.0) -> None:
+    """Wait until camera_replay's heartbeat (in ``status``, service -> ServiceStatus) says it
+    plays: a loop test's own waits count from the first frame, not from the camera's start-up
+    (it starts after the run's settle_s and verifies the whole feed before it plays; 29 s for
+    the 48 s feed on a slow machine)."""
+    from handover.shared.bus import wait_for
+
+    playing = lambda: getattr(status.get("camera_replay"), "state", "") in ("playing", "finished")
+    assert wait_for(playing, timeout_s), f"the camera did not play: {status.get('camera_replay')}"
 
 
 def start_service(name: str, cell: str, listen: int, connect: list[int] = (), capture: bool = False, **env) -> subprocess.Popen:

@@ -60,13 +60,12 @@ import pytest
 from handover.run import run_feed
 from handover.shared.panda import Q_HOME
 from handover.shared.settings import Settings
-from tests.conftest import LOOP_FEED_TIMEOUT, free_port, loop_feed
+from tests.conftest import LONG_LOOP_FEED_S, LOOP_FEED_TIMEOUT, await_playing, free_port, loop_feed
 from tests.test_run import _base_port, _join
 
 PERCEPTION_S = 0.5
 """The reaction bound where the service's death leaves the arm without fresh perception or supervision."""
 FEED_S = 16.0
-LONG_FEED_S = 48.0
 WAITING = ("wait for human", "avoid human")
 
 
@@ -75,7 +74,7 @@ pytestmark = LOOP_FEED_TIMEOUT
 
 @pytest.fixture(scope="module", autouse=True)
 def _feeds():
-    for duration in (FEED_S, LONG_FEED_S):
+    for duration in (FEED_S, LONG_LOOP_FEED_S):
         loop_feed(duration)
 
 
@@ -187,10 +186,7 @@ def _run(cell, tmp_path, case: str, check, duration: float = FEED_S):
         with _join(joining(settings, [eps[n] for n in ("tasker", "robot_sim", "classifier")]), "fault-test") as bus:
             w = Watch(bus)
             when = WHEN.get(case, Watch.mid_approach)
-            # the 60 s count from the first frame: opening a feed verifies all of it, which for
-            # the 48 s feed took 29 s on a slow machine, and the camera starts after settle_s
-            playing = lambda: getattr(w.status.get("camera_replay"), "state", "") in ("playing", "finished")
-            assert wait_for(playing, 180), f"the camera did not play: {w.status.get('camera_replay')}"
+            await_playing(w.status)  # the 60 s count from the first frame
             assert wait_for(lambda: when(w), 60), _story(w)
             pid = w.status[service].pid
             t_kill = time.monotonic()
@@ -328,7 +324,7 @@ def case_planner(cell, tmp_path):
     # restarted planner, which took 9.5 s to come back on a slow machine (its compiled kernels
     # load), with 16 s of feed the second trial ran out of it. 48 s is the franka handover test's
     # feed, the same scenario: one recording serves both.
-    records, w, t_kill, t_restart, _ = _run(cell, tmp_path, "planner", check, duration=LONG_FEED_S)
+    records, w, t_kill, t_restart, _ = _run(cell, tmp_path, "planner", check, duration=LONG_LOOP_FEED_S)
     ticks = [t for t, *_ in w.ops if t_kill <= t <= t_restart]
     gap = max(np.diff([t_kill, *ticks, t_restart]))
     ran = _ran_to_end(w, t_kill, seen["trajectory"])

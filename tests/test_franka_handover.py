@@ -42,11 +42,11 @@ from handover.services.planner.core import Q_DROP
 from handover.shared import topics
 from handover.shared.panda import FR3_Q_MAX, FR3_Q_MIN
 from handover.shared.settings import Settings
-from tests.conftest import LOOP_FEED_TIMEOUT, free_port_block, loop_feed
+from tests.conftest import LONG_LOOP_FEED_S, LOOP_FEED_TIMEOUT, free_port_block, loop_feed
 from tests.test_run import _join  # a session on the run's router, once the launcher has opened it
 
 LOOP = ("planner", "classifier", "franka", "tasker")
-FEED_S = 48.0
+FEED_S = LONG_LOOP_FEED_S
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -15,7 +15,7 @@ import pytest
 
 from handover.run import run_feed
 from handover.shared.settings import Settings
-from tests.conftest import LOOP_FEED_TIMEOUT, free_port_block, loop_feed
+from tests.conftest import LOOP_FEED_TIMEOUT, await_playing, free_port_block, loop_feed
 
 DROP_XY = (0.30, -0.42)
 """Where the planner's drop configuration puts the TCP (handover.services.planner.core.Q_DROP)."""
@@ -99,10 +99,7 @@ def test_the_classifier_killed_mid_approach_stops_the_robot_and_the_handover_sti
         progress: list[float] = []
         bus.subscribe(topics.ROBOT_STATE, lambda s: (robot.append((time.monotonic(), s.mode)), progress.append(s.trajectory_progress)))
         bus.subscribe(topics.STATUS, lambda s: status.__setitem__(s.service, s))
-        # the 60 s below count from the first frame (the camera starts after settle_s and verifies
-        # the whole feed before it plays)
-        playing = lambda: getattr(status.get("camera_replay"), "state", "") in ("playing", "finished")
-        assert wait_for(playing, 180), f"the camera did not play: {status.get('camera_replay')}"
+        await_playing(status)  # the 60 s below count from the first frame
         # kill mid-approach: following the plan with most of the trajectory still to go (a kill in
         # its last moments would race the trajectory's own end)
         assert wait_for(lambda: ops and ops[-1][1] == "follow plan" and robot and robot[-1][1] == "executing" and progress[-1] < 0.5, 60), ops[-5:]

@@ -199,8 +199,8 @@ class TraceEntry:
 
 HAND_MOVED = "the hand moved"
 """The watch's reason for a palm beyond ``watch_tolerance_m`` (the one that holds first)."""
-REST_TO_REST_MARGIN = 0.9
-"""A resumed approach keeps to 90 % of the limits its plan was timed to, as a re-aimed one does."""
+LIMIT_MARGIN = 0.9
+"""A re-aimed or resumed approach keeps to 90 % of the limits its plan was timed to."""
 
 
 def rest_to_rest(path: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, trajectory_id: str, dt: float = 0.01,
@@ -212,7 +212,7 @@ def rest_to_rest(path: np.ndarray, v_max: np.ndarray, a_max: np.ndarray, traject
     segments (services/planner/timing.py) without its solver. The quintic's peaks, per unit of
     the move: velocity 1.875 / T, acceleration 5.774 / T^2, jerk 60 / T^3."""
     P = np.asarray(path, dtype=float)
-    m = REST_TO_REST_MARGIN
+    m = LIMIT_MARGIN
     v, a, j = (np.asarray(x, dtype=float) for x in (v_max, a_max, j_max))
     times, pos, vel = [np.zeros(1)], [P[:1]], [np.zeros((1, 7))]
     t0 = 0.0
@@ -728,6 +728,16 @@ class Executive:
             return f"{HAND_MOVED} {100 * float(np.linalg.norm(d)):.1f} cm"
         return ""
 
+    def watched(self, g: Goal) -> Status | None:
+        """The watch's verdict for this tick of the final approach: None while it may go on (and
+        no longer holding), RUNNING while it holds still for a moved palm (:meth:`hold`), else
+        FAILED with the goal given up (:meth:`stop_grasp`)."""
+        why = self.watch(g)
+        if not why:
+            self.held_since = None
+            return None
+        return Status.RUNNING if self.hold(why) else self.stop_grasp(why)
+
     def hold(self, why: str) -> bool:
         """Hold the watched approach still, instead of stopping it, while ``why`` is a palm that
         moved and it has not held for ``watch_hold_s`` yet: True while it holds. The arm halts
@@ -820,7 +830,7 @@ class Executive:
         v_max, a_max = g.v_max, g.a_max
         v_ratio = max(float(np.max(np.abs(V2) / v_max)), float(np.max(np.abs(np.diff(P2, axis=0)) / dt / v_max)))
         a_ratio = float(np.max(np.abs(np.diff(V2, axis=0)) / dt / a_max))
-        k = max(1.0, v_ratio / 0.9, math.sqrt(a_ratio / 0.9))
+        k = max(1.0, v_ratio / LIMIT_MARGIN, math.sqrt(a_ratio / LIMIT_MARGIN))
         g.approach = Trajectory(trajectory_id=f"{a.trajectory_id}-r{self.tick_count}", times=t[0] + (t - t[0]) * k,
                                 positions=P2, velocities=V2 / k)
         g.object_position = g.planned_object + d

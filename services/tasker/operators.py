@@ -172,10 +172,9 @@ def grasp_object(x: Executive) -> Status:
             return RUNNING
         x.grasp_stage = "approach"
     if x.grasp_stage == "approach":
-        why = x.watch(goal)
-        if why:
-            return RUNNING if x.hold(why) else x.stop_grasp(why)
-        x.held_since = None
+        verdict = x.watched(goal)
+        if verdict is not None:
+            return verdict
         if x.motion is None or x.motion.purpose != "approach":
             x.retarget(goal)  # not sent yet: aim at the block where it is now
             x.resume(goal)  # and after a hold, go on from where the arm stopped
@@ -190,10 +189,9 @@ def grasp_object(x: Executive) -> Status:
     target = x.close_width(goal) if x.close_target is None else x.close_target
     closing = x.grasp_stage == "close" and x.gripper is not None and x.gripper.width == target
     if not closing:  # once the fingers are on their way, they finish
-        why = x.watch(goal)
-        if why:
-            return RUNNING if x.hold(why) else x.stop_grasp(why)
-        x.held_since = None
+        verdict = x.watched(goal)
+        if verdict is not None:
+            return verdict
         if not x.block_between():
             return x.stop_grasp("the block is not between the fingers")
     x.note = "grasp: closing"
