@@ -154,7 +154,7 @@ def tracking(b: _Bench, q0: np.ndarray) -> dict:
     paths = [[q0 + np.asarray(o)] for o in TRACK_OFFSETS] + [[q0 + 0.5 * np.asarray(TRACK_OFFSETS[0]), q0]]
     for path in paths:
         traj = b.plan(*path)
-        _, k = b.run(traj)
+        cid, k = b.run(traj)
         if not b.idle(traj.duration + 10):
             raise RuntimeError(f"{traj.trajectory_id} did not finish: {b.watch.last()}")
         t, P, V = np.asarray(traj.times), np.asarray(traj.positions), np.asarray(traj.velocities)
@@ -168,11 +168,13 @@ def tracking(b: _Bench, q0: np.ndarray) -> dict:
         end = b.watch.last()
         m = np.array(mine)
         errs.append(m)
+        completed = end.trajectory_progress == 1.0 and end.rejected_command_id != cid
         per.append({"trajectory": traj.trajectory_id, "duration_s": round(traj.duration, 3), "states": len(mine),
                     "peak_speed_rad_s": round(float(np.abs(V).max()), 3),
                     "max_rad": round(float(m.max()), 5), "rms_rad": round(float(np.sqrt(np.mean(m ** 2))), 5),
                     "end_error_rad": round(float(np.abs(np.asarray(end.q) - P[-1]).max()), 5),
-                    "completed": end.trajectory_progress == 1.0 and end.rejected_command_id != traj.trajectory_id})
+                    "completed": completed,
+                    "why_not": None if completed else (end.rejected_reason if end.rejected_command_id == cid else end.error) or None})
         b.say(f"tracked {traj.trajectory_id}: {per[-1]['duration_s']} s, max {per[-1]['max_rad']} rad, rms {per[-1]['rms_rad']} rad")
     a = np.concatenate(errs)
     return {"max_rad": round(float(a.max()), 5), "rms_rad": round(float(np.sqrt(np.mean(a ** 2))), 5), "states": int(len(a)),

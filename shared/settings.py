@@ -448,7 +448,9 @@ class FrankaSettings(Section):
         "where they started): libfranka's epsilon_inner",
     )
     gripper_timeout_s: float = Field(
-        default=5.0, gt=0, le=60, description="a gripper command not answered this long: its connection is cut and made anew"
+        default=5.0, gt=0, le=60,
+        description="a gripper command not answered this long past the time its motion takes (the width to cover over its speed), or "
+        "past a stop sent beside it, on the robot's clock: its connection is cut and made anew",
     )
     stall_s: float = Field(default=0.5, gt=0, le=10, description="no new robot state for this long: the connection is lost")
     reconnect_s: float = Field(default=1.0, gt=0, le=60, description="between attempts to reach a robot that is not there")

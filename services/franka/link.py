@@ -21,9 +21,12 @@ What franky does and why it is used so:
   at once (measured on franky-sim: 6 ms to 1.1 s, the whole close), so a stop freezes the
   fingers at best soon, not surely at once. franky-sim never
   answers a command that a stop interrupted (a real hand does), which would leave the worker
-  waiting for ever: a command unanswered for ``gripper_timeout_s`` gets its connection cut
+  waiting for ever: a command unanswered ``gripper_timeout_s`` past the time its motion takes
+  (the width to cover over its speed), or past a stop sent beside it, gets its connection cut
   (``shutdown`` of the socket, which libfranka's blocked read sees as a lost connection) and the
-  gripper is connected anew.
+  gripper is connected anew. Those times are counted on the robot's clock: franky-sim's hand
+  moves in simulated time, which runs slower than real time on a busy machine (on a real arm the
+  two clocks agree).
 """
 
 from __future__ import annotations
@@ -101,7 +104,10 @@ class GripperLink:
         self._wake = threading.Condition(self._lock)
         self._pending: GripperMove | GripperGrasp | None = None
         self._running: GripperMove | GripperGrasp | None = None
-        self._running_since = 0.0
+        self._now = 0.0
+        """The robot's clock (s), as :meth:`watch` last heard it."""
+        self._deadline = float("inf")
+        """The running command's answer is due by then (robot clock)."""
         self._generation = 0
         self._stopper: threading.Thread | None = None
         self.results: list[tuple[GripperMove | GripperGrasp, bool, str]] = []
@@ -148,6 +154,7 @@ class GripperLink:
             g = self._gripper
             if not running or (self._stopper is not None and self._stopper.is_alive()):
                 return
+            self._deadline = min(self._deadline, self._now + self.timeout_s)  # the stop is answered, or the command cut
 
             def send() -> None:
                 t0 = time.monotonic()
@@ -165,18 +172,25 @@ class GripperLink:
             out, self.results = self.results, []
             return out
 
-    def watch(self) -> None:
-        """Cut and renew the connection of a command unanswered for ``timeout_s`` (see the module)."""
+    def _due(self, action: GripperMove | GripperGrasp) -> float:
+        """When ``action``, starting now, must have been answered: its motion's time plus ``timeout_s``."""
+        travel = abs(action.width - self.width) / max(action.speed, 1e-3) if self.width is not None else 0.0
+        return self._now + travel + self.timeout_s
+
+    def watch(self, now: float) -> None:
+        """Note the robot's clock ``now``; cut and renew the connection of a command whose answer
+        is overdue (see the module)."""
         with self._lock:
-            stuck = self._running is not None and time.monotonic() - self._running_since > self.timeout_s
+            self._now = now
             action = self._running
-        if not stuck:
+            overdue = action is not None and now > self._deadline
+        if not overdue:
             return
-        log.warning("gripper command %s unanswered for %.1f s: reconnecting the gripper", action, self.timeout_s)
+        log.warning("gripper command %s unanswered %.1f s past its due time: reconnecting the gripper", action, self.timeout_s)
         with self._lock:
             self._generation += 1  # the blocked call's outcome is no longer ours
             self._running = None
-            self.results.append((action, False, f"no answer within {self.timeout_s:g} s; the gripper was reconnected"))
+            self.results.append((action, False, f"no answer within {self.timeout_s:g} s of its due time; the gripper was reconnected"))
         _cut(self.host, GRIPPER_PORT)
         try:
             fresh = self._connect()
@@ -209,7 +223,8 @@ class GripperLink:
                 if self._closed.is_set():
                     return
                 action, self._pending = self._pending, None
-                self._running, self._running_since, gen, g = action, time.monotonic(), self._generation, self._gripper
+                self._running, gen, g = action, self._generation, self._gripper
+                self._deadline = self._due(action)
             ok, reason = False, ""
             try:
                 if isinstance(action, GripperGrasp):
@@ -345,7 +360,7 @@ class FrankyLink:
             raise LinkError("the robot reported non-finite joint values")
         g = self.gripper
         if g is not None:
-            g.watch()
+            g.watch(t)
             if g.error is not None and g.width is None:
                 g = None
         return Observation(t=t, wall=wall, q=q, dq=dq, moving=moving,

@@ -133,9 +133,9 @@ def setup(ctx: ServiceContext):
                 log.warning("refused %s %s: %s", cmd.kind, cmd.command_id, ack.reason)
             elif link.connected:
                 carry_out(actions)
-        said = executive.take(timeout=0)
-        if said is not None:
-            core.executive_alive(now, said.speed_limit)
+        told = executive.take(timeout=0)
+        if told is not None:
+            core.executive_alive(now, told.speed_limit)
         if gone.take() and link.connected:
             stop = core.executive_gone()
             if stop:
