@@ -129,8 +129,9 @@ def test_the_closed_loop_demo_hands_a_block_over_through_the_processes(tmp_path,
     mid-approach, the fingers closing on nothing). Ours succeeds in about two attentive trials
     of three (``handover bench``, docs/bench.md). On 2026-12-18 the first person was handed
     over within 13 s in 9 of 16 runs here, and not at all in 4 (a timeout three times, one of
-    them at the demo's own 20 s, and a contact once). How often and how fast it succeeds, and how often it touches the person, are
-    the bench's figures; this test asks that the deployed processes hand a block over."""
+    them at the demo's own 20 s, and a contact once). How often and how fast it succeeds, and
+    how often it touches the person, are the bench's figures; this test asks that the deployed
+    processes hand a block over."""
     import psutil
 
     from handover import demo

@@ -189,7 +189,8 @@ def test_estop_leaves_the_arm_standing_still_until_a_reset(rig):
     start = np.array(rig.last.q)
     traj = rig.plan(start + np.array([1.0, 0.3, 0.0, 0.3, 0.0, 0.0, 0.0]))
     rig.send("trajectory", trajectory=traj)
-    assert rig.wait(lambda: rig.last.trajectory_id == traj.trajectory_id and rig.last.trajectory_progress >= 0.4, traj.duration + 5), rig.why()
+    assert rig.wait(lambda: rig.last.trajectory_id == traj.trajectory_id and rig.last.trajectory_progress >= 0.4,
+                    traj.duration + 5), rig.why()
     speed = float(np.abs(rig.last.dq).max())
     assert speed > 1.0, f"the arm was not under way ({speed:.2f} rad/s)"
     k = len(rig.states)
