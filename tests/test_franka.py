@@ -44,6 +44,7 @@ FOLLOWS_RAD = 0.25
 SLOWEST_PACE = 0.05
 """franky-sim seconds per wall second below which the waits give up (it is stuck, not slow)."""
 WALL_CAP_S = 120.0
+"""However slow franky-sim runs, a wait gives up after this much wall time."""
 
 
 class Rig:
